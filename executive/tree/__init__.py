@@ -1,0 +1,1 @@
+"""The tree language: spec models, units, loader, lint and schema."""
