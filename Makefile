@@ -6,11 +6,14 @@ BIN    := $(VENV)/bin
 # resolving a multi-GB CUDA build for the permissive `torch>=2.3` requirement in pyproject.toml.
 TORCH  ?= torch==2.13.0
 RUN_OUT ?= runs/latest
+# Until the digital twin's dissection tree lands, the main job is the demo tree on fake devices.
+RUN_TREE ?= trees/demo.yaml
+RUN_ARGS ?= --config config/demo.yaml --autonomy supervised --auto-confirm
 
 .PHONY: run test lint typecheck unit system-deps venv install install-dev clean
 
 run: install
-	$(BIN)/surgex run $(RUN_TREE) --out $(RUN_OUT) $(RUN_ARGS)
+	$(BIN)/surgex run $(RUN_TREE) --out $(RUN_OUT) --overwrite $(RUN_ARGS)
 
 test: install-dev
 	$(BIN)/ruff check .

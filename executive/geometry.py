@@ -24,9 +24,13 @@ def _readonly(array: npt.ArrayLike, shape: tuple[int, ...]) -> FloatArray:
     return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Pose:
-    """A rigid transform ``T = (R, p)`` mapping points of a child frame into a parent frame."""
+    """A rigid transform ``T = (R, p)`` mapping points of a child frame into a parent frame.
+
+    Poses compare by identity (``eq=False``): equality of floating-point transforms needs a
+    tolerance, so use :meth:`isclose`.
+    """
 
     position: FloatArray
     rotation: FloatArray
@@ -90,6 +94,12 @@ class Pose:
 
     def with_rotation(self, rotation: npt.ArrayLike) -> Pose:
         return Pose(self.position, np.asarray(rotation, dtype=np.float64))
+
+    def isclose(self, other: Pose, atol: float = 1e-9) -> bool:
+        return bool(
+            np.allclose(self.position, other.position, atol=atol)
+            and np.allclose(self.rotation, other.rotation, atol=atol)
+        )
 
     def distance_to(self, other: Pose) -> float:
         """Euclidean distance between the two origins, metres."""

@@ -151,13 +151,13 @@ class Registry(Generic[T]):
     def _import(self, name: str, target: str) -> T:
         module_name, _, attr = target.partition(":")
         try:
-            module = importlib.import_module(module_name)
-            obj: T = module
+            obj: Any = importlib.import_module(module_name)
             for part in attr.split(".") if attr else []:
                 obj = getattr(obj, part)
         except (ImportError, AttributeError) as exc:
             raise EntryLoadError(self.kind, name, target, exc) from exc
-        return obj
+        loaded: T = obj
+        return loaded
 
     def _read_entry_points(self) -> None:
         if self._entry_points_read:
@@ -186,9 +186,9 @@ conditions: Registry[Any] = Registry(
 
 def register_skill(name: str) -> Callable[[T], T]:
     """Class decorator: ``@register_skill("my_skill")``."""
-    return skills.decorator(name)  # type: ignore[return-value]
+    return skills.decorator(name)
 
 
 def register_condition(name: str) -> Callable[[T], T]:
     """Class decorator: ``@register_condition("my_condition")``."""
-    return conditions.decorator(name)  # type: ignore[return-value]
+    return conditions.decorator(name)

@@ -266,7 +266,10 @@ class SceneQuality:
         object.__setattr__(self, "mask_confidence", MappingProxyType(dict(self.mask_confidence)))
 
 
-_EMPTY_POINTS = _frozen(np.zeros((0, 3)))
+def _no_points() -> FloatArray:
+    points = np.zeros((0, 3))
+    points.flags.writeable = False
+    return points
 
 
 @dataclass(frozen=True)
@@ -295,8 +298,8 @@ class Scene:
     sequence: int = -1
     masks: Mapping[str, BoolArray] = field(default_factory=dict)
     cloud: FloatArray | None = None
-    skeleton_points: FloatArray = field(default_factory=lambda: _EMPTY_POINTS)
-    boundary_points: FloatArray = field(default_factory=lambda: _EMPTY_POINTS)
+    skeleton_points: FloatArray = field(default_factory=_no_points)
+    boundary_points: FloatArray = field(default_factory=_no_points)
     surface_frame: SurfaceFrame | None = None
     boundary_deviation: float | None = None
     boundary_deviation_max: float | None = None
@@ -327,7 +330,7 @@ class Scene:
 
     @property
     def has_boundary(self) -> bool:
-        return self.boundary_points.shape[0] > 0
+        return bool(self.boundary_points.shape[0] > 0)
 
     def age(self, now: float) -> float:
         """Seconds since the source frame was captured."""

@@ -31,6 +31,13 @@ the loader turns every error into ``file:line:col``. Skill and condition paramet
 here (``params``) and validated against each skill's own ``Params`` model by the loader, which
 knows the registry; the validated result is stored on the node (``validated``).
 
+Blackboard references: a parameter whose value is a string ``"$key"`` takes its value from the
+blackboard entry ``key``. The key must have a default under ``blackboard:`` in the same file or
+in one of its includes, and that default must be valid for the parameter; the loader validates
+with the default and records the reference on the node (``refs``: parameter -> key) so the
+runtime can re-read the live value at each activation. ``"$$text"`` is the literal string
+``"$text"``. Only whole parameter values are references, not parts of lists or strings.
+
 Defaults are explicit and documented here, never guessed: a ``sequence`` remembers its running
 child (``memory: true``, the behaviour a task sequence needs: a finished alignment is not
 re-run), a ``selector`` does not (``memory: false``: higher-priority branches are re-checked
@@ -39,66 +46,120 @@ every tick). A ``parallel`` has no default policy at all.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    PrivateAttr,
+    StringConstraints,
+    Tag,
+    model_validator,
+)
 
 from executive.tree.units import Duration
+
+#: Node and tree names appear in logs and the audit trail; an empty one would be unreadable.
+NodeName = Annotated[str, StringConstraints(min_length=1)]
+
+#: Blackboard keys are referred to as ``"$key"``, so they must read as one word.
+BLACKBOARD_KEY_PATTERN = r"^[A-Za-z_][A-Za-z0-9_]*$"
+BlackboardKey = Annotated[str, StringConstraints(pattern=BLACKBOARD_KEY_PATTERN)]
+
+#: A timeout longer than a day is a typo, not a timeout.
+MAX_TIMEOUT_S = 86_400.0
+
+#: Upper bound on repetition counts: a tree that loops more is almost certainly mistyped.
+MAX_REPETITIONS = 1000
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ConditionRef(_Strict):
-    """A condition with parameters, e.g. ``{condition: scene_fresh, params: {max_age: 300 ms}}``."""
+class _HasParams(_Strict):
+    """What the loader attaches to a node with parameters, once it has validated them.
+
+    Private attributes rather than fields, so a tree file cannot set them, they never appear
+    in a dump or the JSON Schema, and they can be attached to a frozen model after validation.
+    """
+
+    _validated: Any = PrivateAttr(default=None)
+    _refs: Mapping[str, str] = PrivateAttr(default_factory=dict)
+
+    @property
+    def validated(self) -> Any:
+        """The ``Params`` instance, built with blackboard defaults for ``"$key"`` parameters."""
+        return self._validated
+
+    @property
+    def refs(self) -> Mapping[str, str]:
+        """Parameter name -> blackboard key, for parameters written as ``"$key"``."""
+        return self._refs
+
+    def bind(self, validated: Any, refs: Mapping[str, str]) -> None:
+        """Attach validated parameters; called by the loader, once per node."""
+        self._validated = validated
+        self._refs = MappingProxyType(dict(refs))
+
+
+class ConditionRef(_HasParams):
+    """A condition with parameters, e.g. ``{condition: scene_fresh, params: {max_age: 300 ms}}``.
+
+    A bare name (``- scene_fresh``) is shorthand for a condition without parameters.
+    """
 
     condition: str
     params: dict[str, Any] = Field(default_factory=dict)
-    #: Parameters after validation against the condition's Params model (set by the loader).
-    validated: Any = Field(default=None, exclude=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _shorthand(cls, value: Any) -> Any:
+        return {"condition": value} if isinstance(value, str) else value
 
 
 # ---------------------------------------------------------------------------------- leaves
 
 
-class SkillNode(_Strict):
+class SkillNode(_HasParams):
     """Run a registered skill. ``confirm`` marks a supervised checkpoint (DESIGN §7)."""
 
     skill: str
-    name: str | None = None
+    name: NodeName | None = None
     params: dict[str, Any] = Field(default_factory=dict)
     confirm: str | None = None
-    validated: Any = Field(default=None, exclude=True)
 
 
-class ConditionNode(_Strict):
+class ConditionNode(_HasParams):
     """A condition as a leaf: SUCCESS while it holds, FAILURE otherwise."""
 
     condition: str
-    name: str | None = None
+    name: NodeName | None = None
     params: dict[str, Any] = Field(default_factory=dict)
-    validated: Any = Field(default=None, exclude=True)
 
 
 class SubtreeNode(_Strict):
     """The root of an included tree file, by its ``include`` name."""
 
     subtree: str
-    name: str | None = None
+    name: NodeName | None = None
 
 
 # ----------------------------------------------------------------------- composite bodies
 
 
 class SequenceBody(_Strict):
-    name: str | None = None
+    name: NodeName | None = None
     memory: bool = True
     children: list[Node] = Field(min_length=1)
 
 
 class SelectorBody(_Strict):
-    name: str | None = None
+    name: NodeName | None = None
     memory: bool = False
     children: list[Node] = Field(min_length=1)
 
@@ -106,7 +167,7 @@ class SelectorBody(_Strict):
 class ParallelBody(_Strict):
     """Ticks all children each tick. ``policy`` is required: all, one, or n (with ``n``)."""
 
-    name: str | None = None
+    name: NodeName | None = None
     policy: Literal["all", "one", "n"]
     n: int | None = Field(default=None, ge=1)
     children: list[Node] = Field(min_length=1)
@@ -128,9 +189,9 @@ class ParallelBody(_Strict):
 class RetryBody(_Strict):
     """Re-run ``child`` up to ``attempts`` times; ``recovery`` runs between attempts."""
 
-    name: str | None = None
+    name: NodeName | None = None
     attempts: int = Field(ge=1, le=100)
-    backoff: Duration = 0.0
+    backoff: Annotated[Duration, Field(ge=0, le=MAX_TIMEOUT_S)] = 0.0
     recovery: Node | None = None
     child: Node
 
@@ -138,8 +199,8 @@ class RetryBody(_Strict):
 class TimeoutBody(_Strict):
     """Fail ``child`` (safely stopped) when it runs longer than ``duration`` on the run clock."""
 
-    name: str | None = None
-    duration: Duration = Field(gt=0)
+    name: NodeName | None = None
+    duration: Annotated[Duration, Field(gt=0, le=MAX_TIMEOUT_S)]
     child: Node
 
 
@@ -150,10 +211,10 @@ class RepeatBody(_Strict):
     keep the robot cycling for ever; exceeding it is a FAILURE.
     """
 
-    name: str | None = None
-    count: int | None = Field(default=None, ge=1)
+    name: NodeName | None = None
+    count: int | None = Field(default=None, ge=1, le=MAX_REPETITIONS)
     until: ConditionRef | None = None
-    max_repetitions: int = Field(default=20, ge=1)
+    max_repetitions: int = Field(default=20, ge=1, le=MAX_REPETITIONS)
     child: Node
 
     @model_validator(mode="after")
@@ -172,14 +233,14 @@ class GuardBody(_Strict):
     branch").
     """
 
-    name: str | None = None
+    name: NodeName | None = None
     conditions: list[ConditionRef] = Field(min_length=1)
     energy: bool = False
     child: Node
 
 
 class ChildBody(_Strict):
-    name: str | None = None
+    name: NodeName | None = None
     child: Node
 
 
@@ -251,6 +312,10 @@ NODE_KINDS: dict[str, type[BaseModel]] = {
 }
 
 
+#: Kinds that have no child nodes.
+LEAF_KINDS = frozenset({"skill", "condition", "subtree"})
+
+
 def node_kind(value: Any) -> str | None:
     """The kind key of a raw or parsed node; ``None`` when there is not exactly one."""
     if isinstance(value, BaseModel):
@@ -284,14 +349,45 @@ Node = Annotated[
 class TreeFile(_Strict):
     """A whole tree file."""
 
-    name: str
+    name: NodeName
     version: int | str
     description: str | None = None
-    blackboard: dict[str, Any] = Field(default_factory=dict)
-    include: dict[str, str] = Field(default_factory=dict)
+    blackboard: dict[BlackboardKey, Any] = Field(default_factory=dict)
+    include: dict[str, Annotated[str, StringConstraints(min_length=1)]] = Field(
+        default_factory=dict
+    )
     root: Node
 
 
 for _model in (SequenceBody, SelectorBody, ParallelBody, RetryBody, TimeoutBody, RepeatBody,
                GuardBody, ChildBody, TreeFile):
     _model.model_rebuild()
+
+
+def children_of(node: BaseModel) -> list[tuple[tuple[str | int, ...], BaseModel]]:
+    """The child nodes of a parsed node, each with its YAML path relative to ``node``.
+
+    Order: ``children`` in order, then ``child``, then ``recovery``, so that a retry's main
+    branch reads before the branch that runs only between attempts.
+    """
+    kind = node_kind(node)
+    if kind is None or kind in LEAF_KINDS:
+        return []
+    body = getattr(node, kind)
+    found: list[tuple[tuple[str | int, ...], BaseModel]] = []
+    for index, child in enumerate(getattr(body, "children", None) or ()):
+        found.append(((kind, "children", index), child))
+    for field in ("child", "recovery"):
+        child = getattr(body, field, None)
+        if child is not None:
+            found.append(((kind, field), child))
+    return found
+
+
+def condition_refs_of(node: BaseModel) -> list[tuple[tuple[str | int, ...], ConditionRef]]:
+    """A guard's conditions and a repeat's ``until``, with their paths relative to ``node``."""
+    if isinstance(node, GuardNode):
+        return [(("guard", "conditions", i), ref) for i, ref in enumerate(node.guard.conditions)]
+    if isinstance(node, RepeatNode) and node.repeat.until is not None:
+        return [(("repeat", "until"), node.repeat.until)]
+    return []

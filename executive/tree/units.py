@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 from pydantic import BeforeValidator, WithJsonSchema
@@ -115,15 +116,70 @@ def _si(dimension: str) -> BeforeValidator:
     return BeforeValidator(lambda v: parse_quantity(v, dimension))
 
 
+@dataclass(frozen=True)
+class Dimension:
+    """Marks a field as a quantity, so renderers and schema tools can find its dimension.
+
+    Pydantic ignores metadata it does not know, so the marker costs nothing at validation.
+    """
+
+    name: str
+
+
+def dimension_of(metadata: Any) -> str | None:
+    """The dimension of a pydantic field (its ``FieldInfo`` or metadata list), if a quantity."""
+    items = getattr(metadata, "metadata", metadata)
+    for item in items or ():
+        if isinstance(item, Dimension):
+            return item.name
+    return None
+
+
 # Spelled out one by one (not built by a factory) so that type checkers see plain aliases.
-Length = Annotated[float, _si("length"), WithJsonSchema(_schema("length"))]
-Duration = Annotated[float, _si("duration"), WithJsonSchema(_schema("duration"))]
-Angle = Annotated[float, _si("angle"), WithJsonSchema(_schema("angle"))]
-Speed = Annotated[float, _si("speed"), WithJsonSchema(_schema("speed"))]
-AngularSpeed = Annotated[float, _si("angular_speed"), WithJsonSchema(_schema("angular_speed"))]
-Frequency = Annotated[float, _si("frequency"), WithJsonSchema(_schema("frequency"))]
+Length = Annotated[
+    float, _si("length"), WithJsonSchema(_schema("length")), Dimension("length")
+]
+Duration = Annotated[
+    float, _si("duration"), WithJsonSchema(_schema("duration")), Dimension("duration")
+]
+Angle = Annotated[float, _si("angle"), WithJsonSchema(_schema("angle")), Dimension("angle")]
+Speed = Annotated[float, _si("speed"), WithJsonSchema(_schema("speed")), Dimension("speed")]
+AngularSpeed = Annotated[
+    float,
+    _si("angular_speed"),
+    WithJsonSchema(_schema("angular_speed")),
+    Dimension("angular_speed"),
+]
+Frequency = Annotated[
+    float, _si("frequency"), WithJsonSchema(_schema("frequency")), Dimension("frequency")
+]
 
 
 def format_mm(metres: float, digits: int = 2) -> str:
     """Reports print millimetres, as the paper does."""
     return f"{metres * 1e3:.{digits}f} mm"
+
+
+#: The unit each dimension is shown in to a person: millimetres and degrees, as the paper.
+DISPLAY_UNIT = {
+    "length": "mm",
+    "duration": "s",
+    "angle": "deg",
+    "speed": "mm/s",
+    "angular_speed": "deg/s",
+    "frequency": "Hz",
+}
+
+
+def format_quantity(si_value: float, dimension: str, digits: int = 2) -> str:
+    """An SI value in the unit a reader expects (``0.003`` length -> ``'3 mm'``).
+
+    Trailing zeros are dropped so that what is printed reads like what was written in YAML,
+    and the string parses back with :func:`parse_quantity`.
+    """
+    unit = DISPLAY_UNIT[dimension]
+    shown = si_value / UNITS[dimension][unit]
+    text = f"{shown:.{digits}f}".rstrip("0").rstrip(".")
+    if text in ("-0", ""):
+        text = "0"
+    return f"{text} {unit}"

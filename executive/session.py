@@ -1,0 +1,184 @@
+"""One run, assembled: tree + config + backend → runtime, supervisor, runner, audit log.
+
+This is what ``surgex run`` does, as a library call, so that tests and notebooks run trees the
+same way the command line does::
+
+    session = Session.create("trees/demo.yaml", RunConfig(...), seed=3, out=Path("runs/x"))
+    outcome = session.run()
+
+The audit log (``events.jsonl``) starts with a ``run.start`` record holding the tree's and the
+config's hashes and the versions of everything that shapes behaviour (DESIGN §8.14), and ends
+with a ``run.end`` record with the outcome; ``summary.json`` repeats the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, TextIO
+
+from executive.backend import Backend, create_backend
+from executive.blackboard import Blackboard
+from executive.builder import BuiltTree, build_tree
+from executive.config import RunConfig
+from executive.energy import EnergyController
+from executive.motion import ArmDriver
+from executive.recorder import Recorder, config_hash
+from executive.runner import Monitor, Runner
+from executive.runtime import Runtime
+from executive.supervisor import Autonomy, RunState, Supervisor
+from executive.tree.loader import LoadedTree, load_tree
+
+#: Per-tick chatter that stays in events.jsonl but would drown the console.
+_CONSOLE_QUIET = frozenset(
+    {"motion.command", "blackboard.write", "node.status", "node.safe_stop", "energy.keepalive"}
+)
+
+
+def console_worthy(event: str) -> bool:
+    """Progress per node and round, energy edges, guard trips, operator commands."""
+    return event not in _CONSOLE_QUIET
+
+
+class ArmingError(RuntimeError):
+    """Real hardware requested without the explicit arming flag (DESIGN §8.13)."""
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for dist in ("surgical-executive", "py_trees", "mujoco", "numpy", "pydantic"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "absent"
+    return out
+
+
+@dataclass
+class Session:
+    loaded: LoadedTree
+    config: RunConfig
+    backend: Backend
+    runtime: Runtime
+    supervisor: Supervisor
+    runner: Runner
+    recorder: Recorder
+    out: Path | None
+    seed: int
+    built: BuiltTree
+    summary: dict[str, Any] = field(default_factory=dict)
+    started_at: float = 0.0
+
+    @classmethod
+    def create(
+        cls,
+        tree: str | Path | LoadedTree,
+        config: RunConfig,
+        *,
+        seed: int = 0,
+        out: Path | None = None,
+        console: TextIO | None = None,
+        backend: Backend | None = None,
+        monitors: Sequence[tuple[str, Monitor]] = (),
+        confirm_hardware: bool = False,
+        overwrite: bool = False,
+    ) -> Session:
+        loaded = tree if isinstance(tree, LoadedTree) else load_tree(Path(tree))
+        if backend is None:
+            backend = create_backend(config.backend.type, config.backend.options, seed)
+        if backend.hardware and not (config.hardware_armed and confirm_hardware):
+            backend.close()
+            raise ArmingError(
+                f"backend {config.backend.type!r} drives real hardware: set hardware_armed: true "
+                "in the run config and confirm at run time (--arm-hardware)"
+            )
+        clock = backend.clock
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            previous = [out / n for n in ("events.jsonl", "summary.json") if (out / n).exists()]
+            if previous and not overwrite:
+                backend.close()
+                raise FileExistsError(
+                    f"{out} already holds a run's audit log; choose a new --out or --overwrite"
+                )
+            for path in previous:
+                path.unlink()
+        recorder = Recorder(out, clock, console=console, console_filter=console_worthy)
+        missing = sorted(set(config.arms) - set(backend.arms))
+        if missing:
+            raise ValueError(f"config names arms the backend lacks: {', '.join(missing)}")
+        energy = EnergyController(backend.energy_unit, clock, config.energy, recorder)
+        board = Blackboard(
+            loaded.blackboard,
+            clock=clock.now,
+            on_write=lambda a: recorder.event("blackboard.write", key=a.key, client=a.client,
+                                              value=repr(a.value)[:200]),
+        )
+        runtime = Runtime(clock=clock, arms={}, energy=energy, blackboard=board,
+                          events=recorder, perception=backend.perception,
+                          extras=dict(backend.extras()))
+        drivers = {
+            name: ArmDriver(
+                backend.arms[name],
+                backend.registrations[name],
+                clock,
+                limits=arm_config.limits,
+                expected_tool=arm_config.tool,
+                gate=runtime.gate,
+                recorder=recorder,
+            )
+            for name, arm_config in config.arms.items()
+        }
+        runtime.arms = drivers
+        supervisor = Supervisor(
+            runtime.make_safe,
+            runtime.release,
+            autonomy=Autonomy(config.autonomy),
+            auto_confirm=config.auto_confirm,
+            events=recorder,
+        )
+        built = build_tree(loaded)
+        runner = Runner(built, runtime, supervisor, rate_hz=config.rate_hz, monitors=monitors)
+        recorder.event(
+            "run.start",
+            tree=str(loaded.path),
+            tree_sha256=loaded.sha256,
+            config_sha256=config_hash(config),
+            seed=seed,
+            backend=config.backend.type,
+            autonomy=supervisor.autonomy.value,
+            versions=_versions(),
+            argv=sys.argv,
+        )
+        return cls(loaded, config, backend, runtime, supervisor, runner, recorder, out, seed,
+                   built, started_at=clock.now())
+
+    def run(self) -> RunState:
+        try:
+            state = self.runner.run(max_duration=self.config.max_duration)
+        finally:
+            self.runtime.energy.close("session end")
+            self.summary = self._summary()
+            self.recorder.event("run.end", **self.summary)
+            if self.out is not None:
+                (self.out / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
+            self.recorder.close()
+            self.backend.close()
+        return state
+
+    def _summary(self) -> dict[str, Any]:
+        stats = self.runtime.energy.stats
+        return {
+            "outcome": self.supervisor.state.value,
+            "reason": self.supervisor.reason,
+            "duration_s": round(self.runtime.clock.now() - self.started_at, 4),
+            "rounds": self.runtime.round,
+            "energy_on_s": round(stats.total_on, 4),
+            "operator_interventions": self.supervisor.operator_interventions,
+            "ticks": self.runner.stats.summary(),
+        }

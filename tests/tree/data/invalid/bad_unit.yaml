@@ -1,0 +1,8 @@
+name: bad_unit
+version: 1
+root:
+  timeout:
+    duration: 5 s
+    child:
+      skill: approach
+      params: {arm: psm2, offset: 3 mmm}

@@ -1,0 +1,6 @@
+name: cycle_b
+version: 1
+include:
+  a: cycle_a.yaml
+root:
+  subtree: a

@@ -1,0 +1,4 @@
+name: ""
+version: 1
+root:
+  skill: hold

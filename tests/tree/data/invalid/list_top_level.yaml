@@ -1,0 +1,2 @@
+- name: list_top_level
+- version: 1

@@ -1,0 +1,4 @@
+name: tabs
+version: 1
+root:
+	skill: hold

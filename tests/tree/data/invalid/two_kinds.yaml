@@ -1,0 +1,7 @@
+name: two_kinds
+version: 1
+root:
+  sequence:
+    children:
+      - skill: hold
+        condition: scene_fresh

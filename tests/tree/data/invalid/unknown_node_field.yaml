@@ -1,0 +1,5 @@
+name: unknown_node_field
+version: 1
+root:
+  skill: hold
+  parms: {label: x}

@@ -1,0 +1,4 @@
+name: energy_round
+version: 1
+root:
+  skill: energize
