@@ -1,0 +1,94 @@
+"""The tick loop: rate, deadlines, SIGINT, and faults from outside any skill."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+
+import pytest
+
+from executive.conditions import ConditionResult
+from executive.runner import Runner
+from executive.supervisor import RunState
+from executive.testing import Rig
+
+RUNNING = """
+name: t
+version: 1
+root: {skill: scripted, params: {arm: psm1, outcome: running}}
+"""
+
+
+def test_ticks_come_at_the_configured_rate_on_the_run_clock() -> None:
+    rig = Rig.from_yaml(RUNNING, rate_hz=20.0)
+    stamps: list[float] = []
+    rig.runner.on_tick = lambda runner: stamps.append(rig.clock.now())
+    rig.runner.run(max_duration=1.0)
+    # the last tick is the halt under the abort, at the same instant as the one before it
+    gaps = {round(b - a, 9) for a, b in itertools.pairwise(stamps[:-1])}
+    assert gaps == {0.05}
+    assert rig.state is RunState.ABORTED  # max_duration takes the abort path
+    assert "max duration" in rig.supervisor.reason
+
+
+def test_a_tick_that_overruns_its_deadline_is_logged() -> None:
+    rig = Rig.from_yaml(RUNNING, rate_hz=10.0)
+
+    def slow_tick(runner: Runner) -> None:
+        if runner.stats.ticks == 3:
+            rig.clock.advance(0.35)  # this tick took 350 ms of the run clock
+
+    rig.runner.on_tick = slow_tick
+    rig.runner.run(max_duration=1.0)
+    (overrun,) = rig.named("tick.overrun")
+    assert overrun["late_s"] == pytest.approx(0.25, abs=1e-6)
+    assert rig.runner.stats.overruns == 1
+
+
+def test_sigint_takes_the_abort_path() -> None:
+    rig = Rig.from_yaml(RUNNING)
+
+    def interrupt(runner: Runner) -> None:
+        if runner.stats.ticks == 5:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    rig.runner.on_tick = interrupt
+    final = rig.runner.run(max_duration=30.0)
+    assert final is RunState.ABORTED
+    (abort,) = [e for e in rig.named("operator.command") if e["command"] == "abort"]
+    assert abort["source"] == "signal"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_monitor_trip_is_a_latched_fault_before_the_tree_ticks() -> None:
+    calls: list[int] = []
+
+    def tip_consistency(runtime: object) -> ConditionResult:
+        calls.append(1)
+        ok = len(calls) < 4
+        return ConditionResult(ok, "" if ok else "tracked tip 9.1 mm from kinematic tip",
+                               {"disagreement_mm": 9.1})
+
+    rig = Rig.from_yaml(RUNNING, monitors=[("vision_kinematics", tip_consistency)])
+    rig.start().tick(5)
+    assert rig.state is RunState.FAULTED
+    (trip,) = rig.named("monitor.trip")
+    assert trip["monitor"] == "vision_kinematics"
+    assert trip["values"]["disagreement_mm"] == 9.1
+    servo_times = [c.t for c in rig.arms["psm1"].commands if c.kind == "servo_cp"]
+    assert max(servo_times) < 0.3 + 1e-9  # the tree did not tick once the monitor tripped
+
+
+def test_an_exception_outside_any_skill_is_a_fault_not_a_crash() -> None:
+    rig = Rig.from_yaml(RUNNING)
+    rig.start().tick(2)
+
+    def broken() -> None:
+        raise RuntimeError("perception service died")
+
+    rig.perception.latest = broken  # type: ignore[method-assign,assignment]
+    rig.tick()
+    assert rig.state is RunState.FAULTED
+    assert "perception service died" in rig.supervisor.reason
+    assert not rig.energy_unit.is_on
