@@ -41,7 +41,7 @@ def test_an_unknown_name_gets_the_nearest_names_and_the_list() -> None:
     with pytest.raises(UnknownNameError) as info:
         registry.skills.get("energise")
     assert info.value.suggestions[0] == "energize"
-    assert "did you mean 'energize'?" in str(info.value)
+    assert "did you mean 'energize'" in str(info.value)
     assert "Known skills: confirm, energize" in str(info.value)
 
 
@@ -68,7 +68,8 @@ def test_the_decorator_registers_and_tests_can_unregister() -> None:
 def test_a_lazy_entry_that_cannot_be_imported_says_so() -> None:
     local: Registry[type] = Registry("skill", "surgex.none")
     local.register("ghost", "nowhere.at_all:Ghost")
-    with pytest.raises(RegistryError, match=re.escape("could not be loaded from 'nowhere.at_all:Ghost'")):
+    message = re.escape("could not be loaded from 'nowhere.at_all:Ghost'")
+    with pytest.raises(RegistryError, match=message):
         local.get("ghost")
 
 
