@@ -1,0 +1,131 @@
+"""Benchmarks of the digital twin: physics real-time factor and stereo render rate.
+
+Run: ``.venv/bin/python benchmarks/bench_sim.py`` (prints figures; not a test).
+
+Each figure comes with a naive baseline measured in the same run:
+
+* physics: the shipped control scheme (arms, grasp, ESU and tissue models updated once per
+  4 ms control period, MuJoCo stepped in a batch) against updating them every 2 ms physics
+  step; goal: ≥ 5× real time for the full scene, headless, no rendering.
+* rendering: the shipped camera (one GL context and scene reused, colour + depth in one pass,
+  the right eye only moves the camera, labels only when asked) against MuJoCo's stock
+  ``Renderer`` created afresh for every frame with a separate depth pass; goal ≥ 10 stereo
+  frames/s at 640×512 on 2 cores.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+
+import sim  # noqa: F401  (chooses MUJOCO_GL before mujoco is imported)
+from executive.geometry import Pose
+from sim.backend import create
+from sim.config import PhysicsConfig, SimConfig
+
+DOWN = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _busy_scene(config: SimConfig) -> tuple[object, float]:
+    """A scene with the gallbladder grasped and being pulled, the hook moving, energy on."""
+    backend = create(config, seed=0)
+    w = backend.world
+    a = w.anatomy
+    target = w.vertex_positions()[(a.nu // 2) * a.nv + a.nv - 2]
+    w.set_tool_pose_world("fbf", Pose(target, DOWN))
+    jaw = backend.arms["psm2"].jaw
+    jaw.servo_jp(1.0)
+    backend.clock.sleep_until(0.2)
+    jaw.servo_jp(-0.2)
+    backend.clock.sleep_until(0.4)
+    return backend, backend.clock.now()
+
+
+def physics_rtf(config: SimConfig, sim_seconds: float) -> float:
+    backend, t0 = _busy_scene(config)
+    arm = backend.arms["psm2"]  # type: ignore[attr-defined]
+    hook = backend.arms["psm1"]  # type: ignore[attr-defined]
+    start, hook_start = arm.measured_cp().value, hook.measured_cp().value
+    wall = time.perf_counter()
+    t = t0
+    while t < t0 + sim_seconds:
+        t += 0.01  # a 100 Hz tick, as the executive's runner
+        s = (t - t0) / sim_seconds
+        arm.servo_cp(start.with_position(start.position + np.array([0.0, -0.01 * s, 0.0])))
+        hook.servo_cp(hook_start.with_position(hook_start.position + np.array([0.005 * s, 0, 0])))
+        backend.energy_unit.keep_alive()  # type: ignore[attr-defined]
+        backend.clock.sleep_until(t)  # type: ignore[attr-defined]
+    elapsed = time.perf_counter() - wall
+    backend.close()  # type: ignore[attr-defined]
+    return sim_seconds / elapsed
+
+
+def render_rate(frames: int, **kinds: bool) -> float:
+    backend = create(seed=0)
+    backend.camera.capture(**kinds)  # the context is made on first use; not timed
+    wall = time.perf_counter()
+    for _ in range(frames):
+        backend.world.step(0.01)
+        backend.camera.capture(**kinds)
+    elapsed = time.perf_counter() - wall
+    backend.world.step(0.0)
+    backend.close()
+    return frames / elapsed
+
+
+def naive_render_rate(frames: int) -> float:
+    """Stock mujoco.Renderer made per frame; RGB left, depth left (second pass), RGB right."""
+    import mujoco
+
+    backend = create(seed=0)
+    m, d = backend.world.model, backend.world.data
+    cfg = backend.world.config.camera
+    wall = time.perf_counter()
+    for _ in range(frames):
+        backend.world.step(0.01)
+        renderer = mujoco.Renderer(m, cfg.height, cfg.width)
+        renderer.update_scene(d, "ecm_left")
+        renderer.render()
+        renderer.enable_depth_rendering()
+        renderer.render()
+        renderer.disable_depth_rendering()
+        renderer.update_scene(d, "ecm_right")
+        renderer.render()
+        renderer.close()
+    elapsed = time.perf_counter() - wall
+    backend.close()
+    return frames / elapsed
+
+
+def main() -> None:
+    print(f"cores: {os.cpu_count()}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+    shipped = SimConfig()
+    naive = SimConfig(physics=PhysicsConfig(control_period=shipped.physics.timestep))
+    rtf = physics_rtf(shipped, 3.0)
+    rtf_naive = physics_rtf(naive, 3.0)
+    print(
+        f"physics, full scene (grasp + pull + moving hook, 100 Hz ticks): "
+        f"{rtf:.1f}x real time (goal >= 5x); control every physics step: {rtf_naive:.1f}x; "
+        f"ratio {rtf / rtf_naive:.2f}"
+    )
+    rgb = render_rate(30, depth=False, labels=False, keypoints=False)
+    stereo = render_rate(30, depth=True, labels=False, keypoints=True)
+    full = render_rate(30, depth=True, labels=True, keypoints=True)
+    base = naive_render_rate(10)
+    print(f"stereo RGB only (640x512): {rgb:.1f} frames/s")
+    print(
+        f"stereo RGB + left depth + keypoints: {stereo:.1f} frames/s (goal >= 10); "
+        f"naive (fresh Renderer per frame, separate depth pass): {base:.1f} frames/s; "
+        f"ratio {stereo / base:.1f}"
+    )
+    print(f"stereo RGB + depth + labels + keypoints: {full:.1f} frames/s")
+
+
+if __name__ == "__main__":
+    main()

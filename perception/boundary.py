@@ -1,0 +1,828 @@
+"""Gallbladder/liver boundary, skeleton, surface frame and grasp point (paper §III-B, DESIGN §9).
+
+Input: boolean masks of the gallbladder, the liver and (optionally) the liver bed, and the
+organised point cloud of the same frame. Output: one :class:`BoundaryResult`, which is either a
+measurement or an explicit no-result with ``error`` set — bad data never raises into the caller.
+
+Pipeline and the reasons behind each step:
+
+1. **Largest component, holes filled.** ``cv2.findContours(RETR_EXTERNAL)`` gives the outer
+   contour of every component in one pass (much cheaper than a labelling pass); the largest one
+   is redrawn filled, which removes holes (specular highlights, instruments over the organ).
+2. **Crop and downsample.** Lee's skeleton costs about 30 ms on a full 640×512 frame but only
+   depends on the mask near the organ, so it runs on the bounding box (+ margin), downsampled by
+   an integer factor so that the longer side is about ``skeleton_max_side_px`` — never so far
+   that the narrower side drops below ``skeleton_min_width_px``. The skeleton only decides the
+   side and the grasp centre, where one or two pixels do not matter; the *boundary* is always
+   taken from the full-resolution contour.
+3. **Main medial path.** Lee's skeleton has spurs wherever the contour is bumpy. The longest
+   geodesic path of the skeleton graph (two Dijkstra sweeps; exact on a tree, which the skeleton
+   of a hole-free mask is up to tiny 8-connectivity loops) is the medial axis the paper means.
+4. **Adjacency, locally.** The published implementation keeps contour points inside a ±60° cone
+   around the PCA axis, measured from the centre; near the two ends of the attached arc the
+   direction from the centre leaves the cone, so it misses them (about half of the interface).
+   Here every contour pixel is tested on its own: rays are cast from it along its *outward
+   contour normal* (± ``adjacency_cone_deg``) and the first liver or liver-bed pixels hit must
+   lie within ``adjacency_distance`` (5 mm) **in 3D**. The 3D test rejects occluding edges (a
+   free gallbladder edge lying over the liver, centimetres above it); the normal test rejects
+   contour points that merely run alongside the liver past the end of the attachment.
+5. **Side.** Adjacent points are grouped into contiguous runs along the contour (gaps shorter
+   than ``merge_gap`` bridged). If runs lie on both sides of the skeleton's principal axis, the
+   side with more contact is kept (or the configured side) — PCA only resolves ambiguity, it does
+   not cut the attached arc.
+6. **Order.** Points are ordered clockwise as seen by the camera (the contour is oriented so),
+   starting after the largest gap, so the sequence runs from one end of the interface to the
+   other — the paper's "clockwise from the centre".
+7. **Surface frame** by PCA of the cloud between the skeleton and the boundary (the gallbladder
+   pixels on the boundary side, within the boundary's extent along the axis): normal = least
+   variance axis, towards the camera; secondary = the in-plane axis closer to the
+   skeleton→boundary direction, pointing that way (the paper's "realignment"); primary =
+   secondary × normal, so the frame is right-handed.
+8. **Deviation** = mean distance of the boundary points from their principal line, weighted by
+   the arc length each point stands for, so that 8-connected pixel steps (1 or √2 apart) do not
+   bias it. ``deviation_max`` is the largest unweighted distance.
+9. **Grasp point**: the surface point nearest to the point ``grasp_fraction`` of the way from the
+   skeleton's centre to the nearest boundary point, moved ``grasp_offset`` along the grasping
+   direction (into the surface, ``-normal``).
+
+:func:`extract_boundary_naive` runs the same pipeline on the full frame without crop or
+downsampling; it is the baseline of ``benchmarks/bench_boundary.py``.
+"""
+
+from __future__ import annotations
+
+import enum
+import heapq
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal, TypeVar, cast
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+from skimage.morphology import skeletonize
+
+from perception.scene import BoolArray, FloatArray, SurfaceFrame
+
+__all__ = [
+    "BoundaryParams",
+    "BoundaryQuality",
+    "BoundaryResult",
+    "extract_boundary",
+    "extract_boundary_naive",
+]
+
+IntArray = npt.NDArray[np.int64]
+_Array = TypeVar("_Array", bound=np.ndarray[Any, Any])
+
+_EMPTY3 = np.zeros((0, 3))
+_EMPTY2 = np.zeros((0, 2), dtype=np.int64)
+
+
+class BoundaryQuality(str, enum.Enum):
+    """How far a :class:`BoundaryResult` can be trusted."""
+
+    OK = "ok"
+    DEGRADED = "degraded"  # a result, with something weak: see ``notes``
+    NONE = "none"  # no boundary: see ``error``
+
+
+class BoundaryParams(BaseModel):
+    """Thresholds of the boundary extractor (SI units)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    adjacency_distance: float = Field(
+        0.005, gt=0.0, description="contour point to liver/liver bed, 3D, metres (paper: 5 mm)"
+    )
+    adjacency_cone_deg: float = Field(
+        15.0, ge=0.0, le=60.0, description="rays at ±this angle around the outward normal"
+    )
+    min_gallbladder_area_px: int = Field(150, ge=1)
+    crop_margin_px: int = Field(3, ge=1)
+    skeleton_max_side_px: int = Field(80, ge=16, description="target longer side for Lee")
+    skeleton_min_width_px: int = Field(12, ge=3, description="never downsample below this")
+    side: Literal["auto", "right", "left"] = Field(
+        "auto", description="side of the skeleton to keep; auto = the side with more contact"
+    )
+    side_ambiguity_ratio: float = Field(
+        0.5, gt=0.0, le=1.0, description="contact on the other side above this fraction: noted"
+    )
+    merge_gap: float = Field(0.003, ge=0.0, description="bridge contact gaps up to this, metres")
+    two_sided_fraction: float = Field(
+        0.25,
+        gt=0.0,
+        le=0.5,
+        description="a contact run with at least this fraction on each side of the skeleton is "
+        "split by side (organ surrounded by liver); below it, the run wraps a tip and stays whole",
+    )
+    min_run_points: int = Field(3, ge=1, description="drop contact runs shorter than this")
+    tangent_half_window: int = Field(4, ge=1, description="contour points each side for normals")
+    max_ray_px: int = Field(150, ge=2)
+    min_boundary_points: int = Field(5, ge=1, description="fewer: quality DEGRADED")
+    frame_stride_px: int = Field(3, ge=1, description="pixel stride of the frame's PCA sample")
+    frame_inner_margin: float = Field(
+        0.15, ge=0.0, lt=1.0, description="skip this fraction of the skeleton-boundary distance"
+    )
+    min_frame_points: int = Field(20, ge=4)
+    grasp_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    grasp_offset: float = Field(0.0, description="along the grasping direction (-normal), m")
+
+
+@dataclass(frozen=True)
+class BoundaryResult:
+    """Everything the extractor measured, or why it could not.
+
+    Attributes:
+        skeleton_points: (N, 3) main medial path, in order from one end to the other.
+        skeleton_pixels: (N, 2) their (u, v) pixels.
+        boundary_points: (M, 3) attached interface, clockwise as seen by the camera.
+        boundary_pixels: (M, 2) their (u, v) pixels.
+        surface_frame: PCA frame between skeleton and boundary, or ``None``.
+        deviation_mean: arc-length weighted mean distance of the boundary from its PCA line, m.
+        deviation_max: largest such distance, m.
+        grasp_point: (3,) or ``None``.
+        side: which side of the skeleton (as seen in the image) the boundary lies on.
+        contour_points: full-resolution contour pixels of the gallbladder.
+        adjacent_points: contour pixels that passed the 3D adjacency test (both sides).
+        cloud_valid_fraction: fraction of (sampled) gallbladder pixels with a finite point.
+        quality: OK, DEGRADED (see ``notes``) or NONE (see ``error``).
+        error: why there is no boundary, or ``None``.
+        notes: what is weak about a result that exists.
+    """
+
+    skeleton_points: FloatArray = field(default_factory=lambda: _EMPTY3.copy())
+    skeleton_pixels: IntArray = field(default_factory=lambda: _EMPTY2.copy())
+    boundary_points: FloatArray = field(default_factory=lambda: _EMPTY3.copy())
+    boundary_pixels: IntArray = field(default_factory=lambda: _EMPTY2.copy())
+    surface_frame: SurfaceFrame | None = None
+    deviation_mean: float | None = None
+    deviation_max: float | None = None
+    grasp_point: FloatArray | None = None
+    side: Literal["right", "left"] | None = None
+    contour_points: int = 0
+    adjacent_points: int = 0
+    cloud_valid_fraction: float = 0.0
+    quality: BoundaryQuality = BoundaryQuality.NONE
+    error: str | None = None
+    notes: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("skeleton_points", "skeleton_pixels", "boundary_points", "boundary_pixels",
+                     "grasp_point"):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.array(value)
+                value.flags.writeable = False
+                object.__setattr__(self, name, value)
+
+    @property
+    def ok(self) -> bool:
+        """A boundary was measured (possibly DEGRADED)."""
+        return self.error is None
+
+    @property
+    def skeleton_count(self) -> int:
+        return int(self.skeleton_points.shape[0])
+
+    @property
+    def boundary_count(self) -> int:
+        return int(self.boundary_points.shape[0])
+
+
+def extract_boundary(
+    gallbladder: npt.ArrayLike,
+    liver: npt.ArrayLike,
+    liver_bed: npt.ArrayLike | None,
+    cloud: npt.ArrayLike,
+    params: BoundaryParams | None = None,
+) -> BoundaryResult:
+    """Boundary extraction with crop and downsampled skeleton (the production path)."""
+    return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(), fast=True)
+
+
+def extract_boundary_naive(
+    gallbladder: npt.ArrayLike,
+    liver: npt.ArrayLike,
+    liver_bed: npt.ArrayLike | None,
+    cloud: npt.ArrayLike,
+    params: BoundaryParams | None = None,
+) -> BoundaryResult:
+    """The same pipeline with a full-frame Lee skeleton, no crop, no downsampling (baseline)."""
+    return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(), fast=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Pipeline
+# --------------------------------------------------------------------------------------------
+
+
+def _as_mask(value: npt.ArrayLike | None, shape: tuple[int, int], name: str) -> BoolArray | str:
+    if value is None:
+        return np.zeros(shape, dtype=bool)
+    mask = np.asarray(value)
+    if mask.shape != shape:
+        return f"{name} mask shape {mask.shape} does not match the cloud {shape}"
+    if mask.dtype != np.bool_:
+        if not np.issubdtype(mask.dtype, np.number):
+            return f"{name} mask has dtype {mask.dtype}, expected bool"
+        # NaN compares unequal to 0, so a NaN-filled float mask would read as all-True.
+        mask = np.nan_to_num(mask.astype(np.float64), nan=0.0) != 0
+    return np.ascontiguousarray(mask)
+
+
+def _extract(
+    gallbladder: npt.ArrayLike,
+    liver: npt.ArrayLike,
+    liver_bed: npt.ArrayLike | None,
+    cloud_in: npt.ArrayLike,
+    params: BoundaryParams,
+    *,
+    fast: bool,
+) -> BoundaryResult:
+    cloud = np.asarray(cloud_in)
+    if cloud.ndim != 3 or cloud.shape[2] != 3 or not np.issubdtype(cloud.dtype, np.floating):
+        return BoundaryResult(error=f"cloud must be a float H×W×3 array, got {cloud.shape}")
+    shape = (int(cloud.shape[0]), int(cloud.shape[1]))
+    masks: list[BoolArray] = []
+    for name, value in (("gallbladder", gallbladder), ("liver", liver), ("liver_bed", liver_bed)):
+        mask = _as_mask(value, shape, name)
+        if isinstance(mask, str):
+            return BoundaryResult(error=mask)
+        masks.append(mask)
+    gb_mask, liver_mask, bed_mask = masks
+    attached_to = liver_mask | bed_mask
+
+    # 1. Largest outer contour; holes are filled by redrawing it.
+    contours, _ = cv2.findContours(
+        gb_mask.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+    )
+    if not contours:
+        return BoundaryResult(error="gallbladder mask is empty")
+    contour_cv = max(contours, key=lambda c: (cv2.contourArea(c), len(c)))
+    x, y, w, h = cv2.boundingRect(contour_cv)
+    if fast:
+        m = params.crop_margin_px
+        x0, y0 = max(0, x - m), max(0, y - m)
+        x1, y1 = min(shape[1], x + w + m), min(shape[0], y + h + m)
+    else:
+        x0, y0, x1, y1 = 0, 0, shape[1], shape[0]
+    filled = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+    cv2.drawContours(filled, [contour_cv], -1, 1, thickness=cv2.FILLED, offset=(-x0, -y0))
+    area = int(np.count_nonzero(filled))
+    if area < params.min_gallbladder_area_px:
+        return BoundaryResult(
+            error=f"gallbladder mask too small ({area} px < {params.min_gallbladder_area_px} px)"
+        )
+
+    # 2-3. Skeleton on the (cropped, downsampled) filled mask, reduced to its main path.
+    factor = _downsample_factor(filled.shape, params) if fast else 1
+    skel_px = _main_skeleton_path(filled, factor, x0, y0)
+    skel_px = skel_px[filled[skel_px[:, 1] - y0, skel_px[:, 0] - x0] > 0]
+    if skel_px.shape[0] == 0:
+        return BoundaryResult(error="gallbladder skeleton is empty")
+    skel_xyz_all = cloud[skel_px[:, 1], skel_px[:, 0]].astype(np.float64)
+    skel_valid = np.all(np.isfinite(skel_xyz_all), axis=1)
+    skeleton_pixels = skel_px[skel_valid]
+    skeleton_points = skel_xyz_all[skel_valid]
+
+    # Valid-cloud fraction on a strided sample of the organ (a quality figure for guards).
+    sample_px = _strided_mask_pixels(filled, params.frame_stride_px, x0, y0)
+    sample_xyz = cloud[sample_px[:, 1], sample_px[:, 0]].astype(np.float64)
+    sample_valid = np.all(np.isfinite(sample_xyz), axis=1)
+    valid_fraction = float(sample_valid.mean()) if sample_valid.size else 0.0
+    if skeleton_points.shape[0] == 0:
+        return BoundaryResult(
+            skeleton_pixels=skel_px,
+            cloud_valid_fraction=valid_fraction,
+            error="no valid 3D point on the gallbladder skeleton (cloud is NaN there)",
+        )
+
+    # 4. Contour, clockwise as seen by the camera, lifted to 3D.
+    contour = contour_cv.reshape(-1, 2).astype(np.int64)
+    if _signed_area(contour) < 0:  # positive shoelace area in (u, v-down) = clockwise on screen
+        contour = contour[::-1].copy()
+    contour_xyz = cloud[contour[:, 1], contour[:, 0]].astype(np.float64)
+    contour_valid = np.all(np.isfinite(contour_xyz), axis=1)
+    partial = BoundaryResult(
+        skeleton_points=skeleton_points,
+        skeleton_pixels=skeleton_pixels,
+        contour_points=int(contour.shape[0]),
+        cloud_valid_fraction=valid_fraction,
+    )
+    metres_per_px = _metres_per_pixel(contour, contour_xyz, contour_valid, skeleton_points,
+                                      skeleton_pixels)
+    if metres_per_px is None:
+        return replace(partial, error="no valid 3D points on the gallbladder contour")
+    adjacent = _adjacent_to_liver(
+        contour, contour_xyz, contour_valid, attached_to, cloud, metres_per_px, params
+    )
+    n_adjacent = int(np.count_nonzero(adjacent))
+    partial = replace(partial, adjacent_points=n_adjacent)
+    if n_adjacent == 0:
+        return replace(
+            partial,
+            error=f"no gallbladder contour point within {params.adjacency_distance * 1e3:.1f} mm "
+            "of liver or liver bed",
+        )
+
+    # 5. Side of the skeleton.
+    centre_2d, axis_2d, right_2d = _skeleton_axis(skel_px, filled, x0, y0)
+    offsets = (contour - centre_2d) @ right_2d
+    merge_px = round(params.merge_gap / metres_per_px)
+    runs = _contact_runs(adjacent, merge_px, params.min_run_points)
+    if not runs:
+        return replace(
+            partial, error="contact with liver is only in isolated points (noise), no run"
+        )
+    runs = _split_two_sided_runs(runs, offsets, params.two_sided_fraction)
+    contact = {"right": 0, "left": 0}
+    run_side: list[Literal["right", "left"]] = []
+    for run in runs:
+        side_of_run: Literal["right", "left"] = "right" if offsets[run].sum() >= 0 else "left"
+        run_side.append(side_of_run)
+        contact[side_of_run] += run.size
+    notes: list[str] = []
+    if params.side == "auto":
+        side: Literal["right", "left"] = "right" if contact["right"] >= contact["left"] else "left"
+    else:
+        side = params.side
+    other = contact["left" if side == "right" else "right"]
+    if contact[side] == 0:
+        return replace(partial, error=f"no contact with liver on the {side} side")
+    if other >= params.side_ambiguity_ratio * contact[side]:
+        notes.append(
+            f"contact on both sides of the skeleton ({contact[side]} vs {other} px); "
+            f"kept the {side} side"
+        )
+    kept = np.sort(np.concatenate([r for r, s in zip(runs, run_side, strict=True) if s == side]))
+
+    # 6. Clockwise order starting after the largest gap.
+    kept = _start_after_largest_gap(kept, contour.shape[0])
+    boundary_pixels = contour[kept]
+    boundary_points = contour_xyz[kept]
+    partial = replace(
+        partial, boundary_points=boundary_points, boundary_pixels=boundary_pixels, side=side
+    )
+    if boundary_points.shape[0] < params.min_boundary_points:
+        notes.append(
+            f"only {boundary_points.shape[0]} boundary points (< {params.min_boundary_points})"
+        )
+
+    # 8. Deviation from the principal line.
+    deviation_mean, deviation_max = _line_deviation(boundary_points)
+
+    # 7. Surface frame from the organ between skeleton and boundary.
+    side_sign = 1.0 if side == "right" else -1.0
+    along_b = (boundary_pixels - centre_2d) @ axis_2d
+    sample_off = (sample_px - centre_2d) @ right_2d
+    sample_along = (sample_px - centre_2d) @ axis_2d
+    # Strictly between: a band next to the skeleton line is left out, because a skeleton axis a
+    # pixel or two off would otherwise pull in the far side of the organ, which may lie
+    # centimetres higher (a free edge lifted off the liver).
+    inner = params.frame_inner_margin * float(np.max(side_sign * (boundary_pixels - centre_2d)
+                                                     @ right_2d))
+    between = (
+        sample_valid
+        & (side_sign * sample_off >= inner)
+        & (sample_along >= along_b.min())
+        & (sample_along <= along_b.max())
+    )
+    region = sample_xyz[between]
+    skeleton_centre = _path_midpoint(skeleton_points, skeleton_pixels)
+    frame: SurfaceFrame | None = None
+    grasp: FloatArray | None = None
+    if region.shape[0] < params.min_frame_points:
+        notes.append(
+            f"too few cloud points between skeleton and boundary for a frame "
+            f"({region.shape[0]} < {params.min_frame_points})"
+        )
+    else:
+        frame = _surface_frame(region, skeleton_centre, boundary_points)
+        if frame is None:
+            notes.append("surface points between skeleton and boundary are degenerate")
+    if frame is not None:
+        # 9. Grasp point, kept on the measured surface.
+        nearest = boundary_points[np.argmin(np.linalg.norm(boundary_points - skeleton_centre,
+                                                           axis=1))]
+        target = skeleton_centre + params.grasp_fraction * (nearest - skeleton_centre)
+        on_surface = region[np.argmin(np.linalg.norm(region - target, axis=1))]
+        grasp = on_surface - params.grasp_offset * frame.normal
+
+    quality = BoundaryQuality.DEGRADED if notes else BoundaryQuality.OK
+    return replace(
+        partial,
+        surface_frame=frame,
+        deviation_mean=deviation_mean,
+        deviation_max=deviation_max,
+        grasp_point=grasp,
+        quality=quality,
+        notes=tuple(notes),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Steps
+# --------------------------------------------------------------------------------------------
+
+
+def _downsample_factor(crop_shape: tuple[int, ...], params: BoundaryParams) -> int:
+    longer, shorter = max(crop_shape[:2]), min(crop_shape[:2])
+    by_size = math.ceil(longer / params.skeleton_max_side_px)
+    by_width = shorter // params.skeleton_min_width_px
+    return max(1, min(by_size, by_width))
+
+
+def _main_skeleton_path(filled: npt.NDArray[np.uint8], factor: int, x0: int, y0: int) -> IntArray:
+    """Full-resolution (u, v) pixels of the skeleton's main path, in path order."""
+    if factor > 1:
+        h, w = filled.shape
+        ph, pw = -h % factor, -w % factor
+        padded = np.pad(filled, ((0, ph), (0, pw))) * np.uint8(255)
+        small_u8 = cv2.resize(
+            padded, ((w + pw) // factor, (h + ph) // factor), interpolation=cv2.INTER_AREA
+        )
+        small = small_u8 >= 128
+    else:
+        small = filled > 0
+    if not small.any():
+        return np.zeros((0, 2), dtype=np.int64)
+    skeleton = np.asarray(skeletonize(small, method="lee")) > 0  # type: ignore[no-untyped-call]
+    rows, cols = np.nonzero(skeleton)
+    if rows.size == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    order = _longest_path(rows, cols, skeleton.shape)
+    # Centre of each low-resolution pixel, in full-resolution pixels.
+    u = np.rint(x0 + cols[order] * factor + (factor - 1) / 2.0).astype(np.int64)
+    v = np.rint(y0 + rows[order] * factor + (factor - 1) / 2.0).astype(np.int64)
+    return np.stack((u, v), axis=1)
+
+
+def _longest_path(rows: IntArray, cols: IntArray, shape: tuple[int, ...]) -> IntArray:
+    """Node order of the longest geodesic path in the 8-connected pixel graph (double sweep).
+
+    Plain Dijkstra on adjacency lists: a downsampled skeleton has a few hundred nodes, where
+    scipy's sparse-graph set-up costs more than the search itself.
+    """
+    n = rows.size
+    if n == 1:
+        return np.zeros(1, dtype=np.int64)
+    index = np.full((shape[0] + 2, shape[1] + 2), -1, dtype=np.int64)  # padded: no bounds checks
+    index[rows + 1, cols + 1] = np.arange(n)
+    neighbours: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+    for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        nb = index[rows + 1 + dr, cols + 1 + dc]
+        cost = math.sqrt(2.0) if dr and dc else 1.0
+        for a, b in zip(np.nonzero(nb >= 0)[0].tolist(), nb[nb >= 0].tolist(), strict=True):
+            neighbours[a].append((b, cost))
+            neighbours[b].append((a, cost))
+    # The largest connected piece: downsampling can cut a thin neck into two skeletons.
+    component = np.full(n, -1, dtype=np.int64)
+    sizes: list[int] = []
+    for seed in range(n):
+        if component[seed] >= 0:
+            continue
+        label, stack, size = len(sizes), [seed], 0
+        component[seed] = label
+        while stack:
+            node = stack.pop()
+            size += 1
+            for nb_node, _ in neighbours[node]:
+                if component[nb_node] < 0:
+                    component[nb_node] = label
+                    stack.append(nb_node)
+        sizes.append(size)
+    start = int(np.nonzero(component == int(np.argmax(sizes)))[0][0])
+    a, _ = _farthest(neighbours, start)
+    b, predecessor = _farthest(neighbours, a)
+    path = [b]
+    while path[-1] != a:
+        path.append(predecessor[path[-1]])
+    return np.asarray(path, dtype=np.int64)
+
+
+def _farthest(neighbours: list[list[tuple[int, float]]], source: int) -> tuple[int, list[int]]:
+    """Dijkstra from ``source``: the farthest reachable node and the predecessor list."""
+    distance = [math.inf] * len(neighbours)
+    predecessor = [-1] * len(neighbours)
+    distance[source] = 0.0
+    queue: list[tuple[float, int]] = [(0.0, source)]
+    farthest, farthest_distance = source, 0.0
+    while queue:
+        d, node = heapq.heappop(queue)
+        if d > distance[node]:
+            continue
+        if d > farthest_distance:
+            farthest, farthest_distance = node, d
+        for nb_node, cost in neighbours[node]:
+            candidate = d + cost
+            if candidate < distance[nb_node]:
+                distance[nb_node] = candidate
+                predecessor[nb_node] = node
+                heapq.heappush(queue, (candidate, nb_node))
+    return farthest, predecessor
+
+
+def _strided_mask_pixels(filled: npt.NDArray[np.uint8], stride: int, x0: int, y0: int) -> IntArray:
+    sub = filled[::stride, ::stride]
+    rows, cols = np.nonzero(sub)
+    return np.stack((x0 + cols * stride, y0 + rows * stride), axis=1).astype(np.int64)
+
+
+def _ahead(values: _Array, k: int) -> _Array:
+    """``values`` shifted circularly so that row i holds row i + k (a cheap ``np.roll(-k)``)."""
+    k %= values.shape[0]
+    return cast(_Array, np.concatenate((values[k:], values[:k]))) if k else values
+
+
+def _signed_area(contour: IntArray) -> float:
+    u, v = contour[:, 0].astype(np.float64), contour[:, 1].astype(np.float64)
+    return 0.5 * float(np.sum(u * _ahead(v, 1) - _ahead(u, 1) * v))
+
+
+def _metres_per_pixel(
+    contour: IntArray,
+    contour_xyz: FloatArray,
+    contour_valid: BoolArray,
+    skeleton_points: FloatArray,
+    skeleton_pixels: IntArray,
+) -> float | None:
+    """Lateral scale at the organ, from the cloud itself (the extractor is not given K).
+
+    A low quantile of 3D-step / pixel-step along the contour: steps along a slanted surface are
+    longer than ``Z/f``, never shorter, so the low end is the fronto-parallel scale, which makes
+    the ray length a safe upper bound of the pixels that 5 mm can span.
+    """
+    pair = contour_valid & _ahead(contour_valid, 1)
+    if np.count_nonzero(pair) >= 3:
+        step3 = np.linalg.norm(_ahead(contour_xyz, 1) - contour_xyz, axis=1)[pair]
+        step2 = np.linalg.norm(_ahead(contour, 1) - contour, axis=1)[pair]
+        ratio = step3[step2 > 0] / step2[step2 > 0]
+        ratio = ratio[ratio > 0]
+        if ratio.size:
+            return float(np.quantile(ratio, 0.1))
+    if skeleton_points.shape[0] >= 2:
+        step3 = np.linalg.norm(np.diff(skeleton_points, axis=0), axis=1)
+        step2 = np.linalg.norm(np.diff(skeleton_pixels, axis=0), axis=1)
+        ok = (step2 > 0) & (step3 > 0)
+        if ok.any():
+            return float(np.quantile(step3[ok] / step2[ok], 0.1))
+    return None
+
+
+def _adjacent_to_liver(
+    contour: IntArray,
+    contour_xyz: FloatArray,
+    contour_valid: BoolArray,
+    attached_to: BoolArray,
+    cloud: npt.NDArray[np.floating],
+    metres_per_px: float,
+    params: BoundaryParams,
+) -> BoolArray:
+    """Contour pixels whose outward rays reach liver/liver bed within the 3D distance."""
+    n = contour.shape[0]
+    h, w = attached_to.shape
+    k = min(params.tangent_half_window, max(1, (n - 1) // 2))
+    tangent = (_ahead(contour, k) - _ahead(contour, -k)).astype(np.float64)
+    norm = np.linalg.norm(tangent, axis=1)
+    norm[norm == 0] = 1.0
+    tangent /= norm[:, None]
+    # Clockwise on screen (v down): the outward normal is the tangent turned by -90° on screen.
+    normal = np.stack((tangent[:, 1], -tangent[:, 0]), axis=1)
+    reach = int(min(params.max_ray_px, math.ceil(params.adjacency_distance / metres_per_px) + 1))
+    # Cheap 2D pre-filter: contour pixels with no liver within `reach` pixels cannot pass, and on
+    # a typical frame that is half of the contour (the free side).
+    u0, v0 = contour.min(axis=0) - reach - 1
+    u1, v1 = contour.max(axis=0) + reach + 2
+    u0, v0, u1, v1 = max(0, int(u0)), max(0, int(v0)), min(w, int(u1)), min(h, int(v1))
+    window = np.ascontiguousarray(~attached_to[v0:v1, u0:u1]).view(np.uint8)
+    if window.all():
+        return np.zeros(n, dtype=bool)
+    to_liver = cv2.distanceTransform(window, cv2.DIST_L2, cv2.DIST_MASK_3)
+    near = to_liver[contour[:, 1] - v0, contour[:, 0] - u0] <= reach
+    candidates = np.nonzero(contour_valid & near)[0]
+    base = contour[candidates].astype(np.float64)
+    origin_xyz = contour_xyz[candidates]
+    nrm = normal[candidates]
+    flat_mask = attached_to.reshape(-1)
+    flat_cloud = cloud.reshape(-1, 3)
+    best = np.full(candidates.size, np.inf)
+    cone = math.radians(params.adjacency_cone_deg)
+    angles = (0.0,) if cone == 0.0 else (0.0, -cone, cone)
+    # Two passes: most attached points touch liver within a few pixels, so a short march settles
+    # them and only the rays that found nothing are marched to the full reach. The side rays
+    # are cast only for points the normal ray did not settle.
+    short = min(reach, 8)
+    for angle in angles:
+        c, s = math.cos(angle), math.sin(angle)
+        du = c * nrm[:, 0] - s * nrm[:, 1]
+        dv = s * nrm[:, 0] + c * nrm[:, 1]
+        pending = np.nonzero(best > params.adjacency_distance)[0]
+        for steps in (np.arange(0, short + 1.0), np.arange(short + 1.0, reach + 1.0)):
+            if pending.size == 0 or steps.size == 0:
+                break
+            found = _nearest_hit_distance(
+                base[pending], du[pending], dv[pending], origin_xyz[pending], steps,
+                flat_mask, flat_cloud, w, h,
+            )
+            best[pending] = np.minimum(best[pending], found)
+            pending = pending[~np.isfinite(found)]
+    adjacent = np.zeros(n, dtype=bool)
+    adjacent[candidates] = best <= params.adjacency_distance
+    return adjacent
+
+
+def _nearest_hit_distance(
+    base: FloatArray,
+    du: FloatArray,
+    dv: FloatArray,
+    origin_xyz: FloatArray,
+    steps: FloatArray,
+    flat_mask: BoolArray,
+    flat_cloud: npt.NDArray[np.floating],
+    w: int,
+    h: int,
+) -> FloatArray:
+    """3D distance from each ray's origin to the first liver pixels along it (inf: none)."""
+    u = np.rint(base[:, 0:1] + du[:, None] * steps).astype(np.intp)
+    v = np.rint(base[:, 1:2] + dv[:, None] * steps).astype(np.intp)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    flat = np.where(inside, v * w + u, 0)
+    hit = inside & flat_mask[flat]
+    rows = np.arange(base.shape[0])
+    first = np.argmax(hit, axis=1)
+    has_hit = hit[rows, first]
+    best = np.full(base.shape[0], np.inf)
+    last = steps.size - 1
+    # The first few liver pixels along the ray: the very first sits on a mask edge, where
+    # stereo depth is least reliable (or NaN).
+    for extra in range(3):
+        j = np.minimum(first + extra, last)
+        ok = has_hit & hit[rows, j]
+        if not ok.any():
+            continue
+        idx = rows[ok]
+        distance = np.linalg.norm(flat_cloud[flat[idx, j[ok]]] - origin_xyz[idx], axis=1)
+        best[idx] = np.minimum(best[idx], np.where(np.isfinite(distance), distance, np.inf))
+    return best
+
+
+def _skeleton_axis(
+    skeleton_pixels: IntArray, filled: npt.NDArray[np.uint8], x0: int, y0: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Image centre, principal direction and "right" normal of the skeleton.
+
+    A skeleton too short to have a direction (a round organ shrinks to a point) falls back to
+    the second moments of the filled mask. "Right" is the normal with positive u (or positive v
+    for a horizontal axis): the paper's right side for the usual view of the liver.
+    """
+    direction: FloatArray | None = None
+    centre = skeleton_pixels.mean(axis=0).astype(np.float64)
+    if skeleton_pixels.shape[0] >= 3:
+        centred = skeleton_pixels - centre
+        eigval, eigvec = np.linalg.eigh(centred.T @ centred)
+        if eigval[1] > 1.0:  # an extent of more than about a pixel
+            direction = eigvec[:, 1]
+    if direction is None:
+        moments = cv2.moments(filled, binaryImage=True)
+        centre = np.array(
+            [x0 + moments["m10"] / moments["m00"], y0 + moments["m01"] / moments["m00"]]
+        )
+        theta = 0.5 * math.atan2(2.0 * moments["mu11"], moments["mu20"] - moments["mu02"])
+        direction = np.array([math.cos(theta), math.sin(theta)])
+    right = np.array([-direction[1], direction[0]])
+    if right[0] < -1e-9 or (abs(right[0]) <= 1e-9 and right[1] < 0):
+        right = -right
+    return centre, np.asarray(direction, dtype=np.float64), right
+
+
+def _contact_runs(adjacent: BoolArray, merge_px: int, min_points: int) -> list[IntArray]:
+    """Indices of adjacent contour points grouped into circular runs, small gaps bridged."""
+    n = adjacent.size
+    hits = np.nonzero(adjacent)[0]
+    if hits.size == 0:
+        return []
+    if hits.size == n:
+        return [hits]
+    # Gaps (in contour points) between consecutive hits, circularly.
+    gaps = (_ahead(hits, 1) - hits) % n - 1
+    breaks = np.nonzero(gaps > merge_px)[0]
+    if breaks.size == 0:
+        return [hits] if hits.size >= min_points else []
+    # A run starts after each break; rotate so that the first run starts at index 0.
+    starts = (breaks + 1) % hits.size
+    runs: list[IntArray] = []
+    for a, b in zip(starts, _ahead(starts, 1), strict=True):
+        run = np.concatenate((hits[a:], hits[:b])) if b <= a else hits[a:b]
+        if run.size >= min_points:
+            runs.append(run)
+    return runs
+
+
+def _split_two_sided_runs(
+    runs: list[IntArray], offsets: FloatArray, fraction: float
+) -> list[IntArray]:
+    """Split runs that lie substantially on both sides of the skeleton axis into their sides."""
+    out: list[IntArray] = []
+    for run in runs:
+        right = offsets[run] >= 0
+        minority = min(int(right.sum()), int((~right).sum()))
+        if minority < fraction * run.size:
+            out.append(run)
+            continue
+        # Cut at every change of side along the run; pieces on one side are contiguous.
+        cuts = np.nonzero(right[1:] != right[:-1])[0] + 1
+        out.extend(piece for piece in np.split(run, cuts) if piece.size)
+    return out
+
+
+def _start_after_largest_gap(indices: IntArray, n: int) -> IntArray:
+    """Sorted circular indices, rotated to start just after their largest circular gap."""
+    if indices.size <= 1:
+        return indices
+    gaps = (_ahead(indices, 1) - indices) % n
+    start = (int(np.argmax(gaps)) + 1) % indices.size
+    return np.asarray(_ahead(indices, start), dtype=np.int64)
+
+
+def _arc_weights(points: FloatArray) -> FloatArray:
+    """Arc length each ordered point stands for; jumps over gaps are capped."""
+    if points.shape[0] < 2:
+        return np.ones(points.shape[0])
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    positive = seg[seg > 0]
+    cap = 2.0 * float(np.median(positive)) if positive.size else 1.0
+    seg = np.minimum(seg, cap)
+    weights = np.zeros(points.shape[0])
+    weights[:-1] += 0.5 * seg
+    weights[1:] += 0.5 * seg
+    if weights.sum() <= 0:
+        return np.ones(points.shape[0])
+    return weights
+
+
+def _line_deviation(points: FloatArray) -> tuple[float | None, float | None]:
+    if points.shape[0] < 2:
+        return None, None
+    weights = _arc_weights(points)
+    centre = (weights[:, None] * points).sum(axis=0) / weights.sum()
+    centred = points - centre
+    cov = (weights[:, None] * centred).T @ centred / weights.sum()
+    direction = np.linalg.eigh(cov)[1][:, 2]
+    residual = centred - np.outer(centred @ direction, direction)
+    distance = np.linalg.norm(residual, axis=1)
+    return float((weights * distance).sum() / weights.sum()), float(distance.max())
+
+
+def _path_midpoint(points: FloatArray, pixels: IntArray) -> FloatArray:
+    """The point half-way along an ordered path, by its length in the image.
+
+    Image length rather than 3D length: depth noise zig-zags a 3D path and lengthens it where
+    the cloud is worst, which would drag the "centre" towards the noisiest end.
+    """
+    if points.shape[0] == 1:
+        return np.asarray(points[0], dtype=np.float64)
+    steps = np.linalg.norm(np.diff(pixels.astype(np.float64), axis=0), axis=1)
+    cumulative = np.concatenate(([0.0], np.cumsum(steps)))
+    half = 0.5 * cumulative[-1]
+    i = int(np.clip(np.searchsorted(cumulative, half), 1, points.shape[0] - 1))
+    span = cumulative[i] - cumulative[i - 1]
+    t = 0.0 if span <= 0 else (half - cumulative[i - 1]) / span
+    return np.asarray(points[i - 1] + t * (points[i] - points[i - 1]), dtype=np.float64)
+
+
+def _pca(points: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Centroid, ascending eigenvalues and eigenvectors (columns) of the covariance."""
+    origin = points.mean(axis=0)
+    centred = points - origin
+    eigval, eigvec = np.linalg.eigh(centred.T @ centred / points.shape[0])
+    return origin, eigval, eigvec
+
+
+def _surface_frame(
+    region: FloatArray, skeleton_centre: FloatArray, boundary_points: FloatArray
+) -> SurfaceFrame | None:
+    origin, eigval, eigvec = _pca(region)
+    # One trimming pass: points far off the fitted plane (an instrument over the organ, a
+    # stereo outlier) are dropped and the plane refitted.
+    residual = np.abs((region - origin) @ eigvec[:, 0])
+    scale = max(3.0 * 1.4826 * float(np.median(residual)), 5e-4)
+    inliers = region[residual <= scale]
+    if inliers.shape[0] >= 4 and inliers.shape[0] < region.shape[0]:
+        origin, eigval, eigvec = _pca(inliers)
+    if eigval[1] <= 1e-12:  # a line or a point, not a surface
+        return None
+    normal = eigvec[:, 0]
+    if normal @ (-origin) < 0:  # towards the camera, which sits at the origin of ecm_left
+        normal = -normal
+    towards_boundary = boundary_points.mean(axis=0) - skeleton_centre
+    in_plane = (eigvec[:, 2], eigvec[:, 1])
+    # The paper realigns the axes so that the secondary one runs skeleton -> boundary.
+    secondary = max(in_plane, key=lambda axis: abs(float(axis @ towards_boundary)))
+    if secondary @ towards_boundary < 0:
+        secondary = -secondary
+    secondary = secondary - (secondary @ normal) * normal
+    secondary /= np.linalg.norm(secondary)
+    primary = np.cross(secondary, normal)
+    return SurfaceFrame(origin=origin, axes=np.stack((primary, secondary, normal), axis=1))

@@ -1,0 +1,102 @@
+"""2D image points → 3D by a robust window median over the organised cloud (DESIGN §9).
+
+A keypoint sits on an instrument edge more often than not, so the cloud pixel under it often
+mixes instrument and tissue depth, or is NaN. Taking the median of a small window and rejecting
+points far from it (a MAD test on the distance to the window median) keeps the instrument's depth
+and drops the background's. When too few valid points remain, the answer is NaN: an unmeasured
+keypoint is reported as unmeasured, never filled in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from perception.scene import FloatArray
+
+__all__ = ["LiftingParams", "lift_point", "lift_points"]
+
+# Scale from the median absolute deviation to a Gaussian standard deviation.
+_MAD_TO_SIGMA = 1.4826
+
+
+class LiftingParams(BaseModel):
+    """Window median settings."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    window: int = Field(5, ge=1, description="odd side of the square window, pixels")
+    mad_threshold: float = Field(3.0, gt=0.0, description="reject beyond this many robust sigmas")
+    min_scale: float = Field(
+        2e-4,
+        ge=0.0,
+        description="floor of the robust scale, metres: a window that is mostly one exact depth "
+        "(rendered depth) has MAD 0 and would otherwise reject sub-millimetre noise",
+    )
+    min_valid: int = Field(3, ge=1, description="fewest inlier points for a result")
+
+    @field_validator("window")
+    @classmethod
+    def _odd(cls, value: int) -> int:
+        if value % 2 == 0:
+            raise ValueError(f"window must be odd so it is centred on the pixel, got {value}")
+        return value
+
+
+def _window_points(cloud: FloatArray, u: int, v: int, half: int) -> FloatArray:
+    h, w = cloud.shape[:2]
+    top, bottom = max(0, v - half), min(h, v + half + 1)
+    left, right = max(0, u - half), min(w, u + half + 1)
+    points = cloud[top:bottom, left:right].reshape(-1, 3)
+    return points[np.all(np.isfinite(points), axis=1)]
+
+
+def _robust_median(points: FloatArray, params: LiftingParams) -> FloatArray:
+    nan = np.full(3, np.nan)
+    if points.shape[0] < params.min_valid:
+        return nan
+    centre = np.median(points, axis=0)
+    distance = np.linalg.norm(points - centre, axis=1)
+    # MAD of the distances about their own median; a bimodal window (instrument over tissue)
+    # has the minority mode far outside it.
+    scale = max(_MAD_TO_SIGMA * float(np.median(np.abs(distance - np.median(distance)))),
+                params.min_scale)
+    inliers = points[distance <= np.median(distance) + params.mad_threshold * scale]
+    if inliers.shape[0] < params.min_valid:
+        return nan
+    return np.asarray(np.median(inliers, axis=0), dtype=np.float64)
+
+
+def lift_point(
+    uv: npt.ArrayLike, cloud: FloatArray, params: LiftingParams | None = None
+) -> FloatArray:
+    """The robust 3D position under pixel ``uv = (u, v)``; NaN (3,) when it cannot be measured."""
+    lifted: FloatArray = lift_points(np.asarray(uv, dtype=np.float64).reshape(1, 2), cloud, params)
+    return np.asarray(lifted[0], dtype=np.float64)
+
+
+def lift_points(
+    points_uv: npt.ArrayLike, cloud: FloatArray, params: LiftingParams | None = None
+) -> FloatArray:
+    """Lift (K, 2) pixel coordinates (u right, v down; NaN = not detected) to (K, 3) metres.
+
+    Rows are NaN for undetected keypoints, points outside the image, a cloud that is not H×W×3,
+    or windows with fewer than ``min_valid`` inliers.
+    """
+    params = params or LiftingParams()
+    uv = np.asarray(points_uv, dtype=np.float64).reshape(-1, 2)
+    out = np.full((uv.shape[0], 3), np.nan)
+    cloud = np.asarray(cloud, dtype=np.float64)
+    if cloud.ndim != 3 or cloud.shape[2] != 3:
+        return out
+    h, w = cloud.shape[:2]
+    half = params.window // 2
+    for i, (u_f, v_f) in enumerate(uv):
+        if not (np.isfinite(u_f) and np.isfinite(v_f)):
+            continue
+        u, v = round(u_f), round(v_f)
+        if not (0 <= u < w and 0 <= v < h):
+            continue
+        out[i] = _robust_median(_window_points(cloud, u, v, half), params)
+    return out

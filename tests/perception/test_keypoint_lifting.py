@@ -1,0 +1,81 @@
+"""Window-median lifting of 2D keypoints with MAD outlier rejection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from perception_synthetic import K
+
+from perception.lifting import LiftingParams, lift_point, lift_points
+from perception.stereo import cloud_from_depth
+
+
+def _plane(depth: float = 0.1, shape: tuple[int, int] = (64, 80)) -> np.ndarray:
+    return cloud_from_depth(np.full(shape, depth), K)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(
+    st.integers(0, 10),  # outliers among the 25 window points: always a minority
+    st.floats(0.01, 0.05),  # how far in front (instrument over tissue), metres
+    st.integers(0, 2**31 - 1),
+)
+def test_median_rejects_a_minority_of_outliers(count: int, offset: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    cloud = _plane()
+    cloud[..., :] += rng.normal(0.0, 0.0002, cloud.shape)  # stereo noise
+    u, v = 40, 30
+    window = [(v + dv, u + du) for dv in range(-2, 3) for du in range(-2, 3)]
+    for i in rng.choice(len(window), size=count, replace=False):
+        r, c = window[i]
+        cloud[r, c] *= (0.1 - offset) / 0.1  # the same ray, nearer the camera
+    truth = _plane()[v, u]
+    lifted = lift_point((u, v), cloud)
+    assert np.linalg.norm(lifted - truth) <= 0.0006
+
+
+def test_outliers_are_rejected_not_averaged() -> None:
+    cloud = _plane()
+    u, v = 40, 30
+    cloud[v - 2 : v + 3, u - 2 : u + 3][:2] = np.array([0.0, 0.0, 0.02])  # 10 of 25 points
+    lifted = lift_point((u, v), cloud)
+    # The inliers are the window's lower three rows: their median is one pixel (0.17 mm) below.
+    np.testing.assert_allclose(lifted, _plane()[v + 1, u], atol=1e-9)
+    mean = np.nanmean(cloud[v - 2 : v + 3, u - 2 : u + 3].reshape(-1, 3), axis=0)
+    assert np.linalg.norm(mean - _plane()[v, u]) > 0.01  # what a plain mean would have done
+
+
+def test_nan_aware_and_nan_when_too_few_valid_points() -> None:
+    cloud = _plane()
+    u, v = 40, 30
+    cloud[v - 2 : v + 3, u - 2 : u + 3] = np.nan
+    cloud[v, u] = _plane()[v, u]
+    cloud[v, u + 1] = _plane()[v, u + 1]
+    assert np.isnan(lift_point((u, v), cloud)).all()  # 2 valid < min_valid 3
+    params = LiftingParams(min_valid=2)
+    assert np.isfinite(lift_point((u, v), cloud, params)).all()
+    cloud[v, u + 2] = _plane()[v, u + 2]
+    np.testing.assert_allclose(lift_point((u, v), cloud), _plane()[v, u + 1], atol=1e-12)
+
+
+def test_undetected_outside_or_malformed_give_nan_rows() -> None:
+    cloud = _plane()
+    points = np.array([[np.nan, 3.0], [-5.0, 3.0], [10.0, 1000.0], [10.2, 9.7]])
+    lifted = lift_points(points, cloud)
+    assert lifted.shape == (4, 3)
+    assert np.isnan(lifted[:3]).all()
+    np.testing.assert_allclose(lifted[3], _plane()[10, 10], atol=1e-9)
+    assert np.isnan(lift_points(points, np.zeros((5, 5)))).all()
+
+
+def test_window_at_the_image_border_uses_what_is_inside() -> None:
+    cloud = _plane()
+    np.testing.assert_allclose(lift_point((0, 0), cloud), np.median(cloud[:3, :3].reshape(-1, 3),
+                                                                     axis=0))
+
+
+def test_window_must_be_odd() -> None:
+    with pytest.raises(ValueError, match="odd"):
+        LiftingParams(window=4)

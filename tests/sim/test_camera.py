@@ -1,0 +1,124 @@
+"""Stereo endoscope: classes, depth/label agreement, the camera convention, calibration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from perception.calibration import load_calibration
+from perception.scene import KEYPOINTS, LABELS, Instrument, StereoCamera
+from sim.backend import SimBackend
+
+
+def test_camera_implements_the_protocol(scene: SimBackend) -> None:
+    assert isinstance(scene.camera, StereoCamera)
+    cal = scene.camera.calibration
+    assert cal.image_size == (640, 512)
+    assert cal.baseline == 0.005
+    assert not np.asarray(cal.D_left).any()
+
+
+def test_default_scene_contains_every_class(scene: SimBackend) -> None:
+    frame = scene.camera.capture()
+    assert frame.labels is not None
+    assert frame.depth is not None
+    present = set(np.unique(frame.labels).tolist())
+    assert present == set(LABELS.values())
+    assert frame.left.shape == (512, 640, 3)
+    assert frame.right.shape == (512, 640, 3)
+    assert not np.array_equal(frame.left, frame.right)  # two viewpoints
+
+
+def test_working_distance_is_endoscope_like(scene: SimBackend) -> None:
+    frame = scene.camera.capture(labels=False, keypoints=False)
+    assert frame.depth is not None
+    centre = frame.depth[256, 320]
+    assert 0.06 <= centre <= 0.13
+
+
+def test_labels_agree_with_depth(scene: SimBackend) -> None:
+    frame = scene.camera.capture()
+    labels, depth = np.asarray(frame.labels), np.asarray(frame.depth)
+    # Background exactly where nothing was hit.
+    assert np.mean((labels == 0) == np.isnan(depth)) > 0.999
+    # Large depth jumps between neighbours happen at label edges (instrument over tissue).
+    dz = np.abs(np.diff(depth, axis=1))
+    edge = labels[:, 1:] != labels[:, :-1]
+    jumps = np.nan_to_num(dz, nan=0.0) > 0.004
+    assert jumps.sum() > 20
+    assert edge[jumps].mean() > 0.95
+    # And instrument/tissue label edges are depth discontinuities.
+    inst = np.isin(labels, [LABELS["fbf"], LABELS["pch"]])
+    tissue = np.isin(labels, [LABELS["liver"], LABELS["gallbladder"], LABELS["liver_bed"]])
+    boundary = (inst[:, 1:] & tissue[:, :-1]) | (tissue[:, 1:] & inst[:, :-1])
+    assert np.nanmedian(dz[boundary]) > 0.004
+
+
+def test_depth_unprojects_onto_the_liver(scene: SimBackend) -> None:
+    """Camera convention: a liver pixel's depth, unprojected with K, lies on the liver."""
+    frame = scene.camera.capture(keypoints=False)
+    labels, depth = np.asarray(frame.labels), np.asarray(frame.depth)
+    K = np.asarray(scene.camera.calibration.K_left)
+    v, u = np.nonzero(labels == LABELS["liver"])
+    pick = np.linspace(0, len(u) - 1, 400).astype(int)
+    u, v = u[pick], v[pick]
+    z = depth[v, u]
+    cam = np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
+    world = scene.camera.pose_world.apply(cam)
+    distance = [scene.world.anatomy.liver_distance(p) for p in world]
+    assert np.median(np.abs(distance)) < 0.0003
+    # The liver mesh is a faceted patch of the sphere: allow its chord error.
+    assert np.max(np.abs(distance)) < 0.0015
+
+
+def test_known_point_projects_where_label_and_keypoint_say(scene: SimBackend) -> None:
+    frame = scene.camera.capture()
+    labels = np.asarray(frame.labels)
+    assert frame.keypoints is not None
+    centre_3d = scene.ground_truth.keypoints_3d()["fbf"][KEYPOINTS[Instrument.FBF].index("Center")]
+    uv = scene.camera.project(centre_3d)[0]
+    assert np.isfinite(uv).all()
+    # The FBF pivot pin is at the jaw root; its projection must be labelled FBF nearby.
+    head = scene.ground_truth.keypoints_3d()["fbf"][0]
+    hu, hv = np.round(scene.camera.project(head)[0]).astype(int)
+    assert labels[hv - 2 : hv + 3, hu - 2 : hu + 3].max() == LABELS["fbf"]
+    # Visible keypoints in the frame equal the ground-truth projections.
+    kp = np.asarray(frame.keypoints["fbf"])
+    visible = np.isfinite(kp).all(axis=1)
+    assert visible.any()
+    truth = scene.ground_truth.keypoints_2d()["fbf"]
+    np.testing.assert_allclose(kp[visible], truth[visible])
+    # And the tool origin from the instrument pose agrees with the Center keypoint.
+    pose = scene.ground_truth.instrument_pose("fbf")
+    np.testing.assert_allclose(pose.position, centre_3d, atol=1e-9)
+    assert kp.shape == (5, 2)
+    assert np.asarray(frame.keypoints["pch"]).shape == (8, 2)
+
+
+def test_optional_outputs_are_skipped(scene: SimBackend) -> None:
+    frame = scene.camera.capture(depth=False, labels=False, keypoints=False)
+    assert frame.depth is None
+    assert frame.labels is None
+    assert frame.keypoints is None
+
+
+def test_calibration_round_trips(scene: SimBackend, tmp_path: Path) -> None:
+    path = tmp_path / "camera.yaml"
+    scene.camera.save_calibration(path)
+    loaded = load_calibration(path)
+    np.testing.assert_allclose(loaded.K_left, scene.camera.calibration.K_left)
+    np.testing.assert_allclose(loaded.T, [-0.005, 0.0, 0.0])
+
+
+def test_stereo_disparity_matches_baseline(scene: SimBackend) -> None:
+    """A point seen by both eyes shifts by f·b/z pixels, as the calibration says."""
+    cal = scene.camera.calibration
+    p = scene.ground_truth.keypoints_3d()["fbf"][2]
+    right = p + np.asarray(cal.T)
+    f = np.asarray(cal.K_left)[0, 0]
+    u_left = scene.camera.project(p)[0, 0]
+    u_right = scene.camera.project(right)[0, 0]
+    assert u_left - u_right == np.float64(f * cal.baseline / p[2]).round(9) or np.isclose(
+        u_left - u_right, f * cal.baseline / p[2]
+    )

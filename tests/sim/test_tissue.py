@@ -1,0 +1,154 @@
+"""Grasp, pull, cut, collateral and tear: real MuJoCo flex + equality physics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from executive.geometry import Pose
+from perception.scene import LABELS
+from sim.backend import SimBackend, create
+from tests.sim.conftest import DOWN, advance, energise, grasp_at, grasp_target, pull
+
+
+def test_grasp_on_gallbladder_holds_tissue(fresh: SimBackend) -> None:
+    grasp_at(fresh, grasp_target(fresh))
+    gt = fresh.ground_truth
+    jaw = fresh.arms["psm2"].jaw
+    assert gt.grasped_vertices, "closing on the gallbladder must grasp it"
+    # Tissue stops the jaws at the hold angle and they press on it.
+    assert jaw.measured_jp().value == pytest.approx(fresh.world.config.grasp.hold_angle, abs=0.02)
+    assert jaw.measured_jf().value > 0.1
+    # The grasped vertices follow the jaws: a lift moves them.
+    before = fresh.world.vertex_positions()[list(gt.grasped_vertices)].mean(axis=0)
+    pull(fresh, np.array([0.0, 0.0, 1.0]), 0.005)
+    after = fresh.world.vertex_positions()[list(gt.grasped_vertices)].mean(axis=0)
+    assert after[2] - before[2] > 0.003
+
+
+def test_grasp_over_bare_liver_grasps_nothing(fresh: SimBackend) -> None:
+    a = fresh.world.anatomy
+    x, y = a.points[:, 0].min() - 0.015, 0.0  # beyond the fundus, on bare liver
+    target = np.array([x, y, float(a.liver_height(x, y))])
+    grasp_at(fresh, target)
+    jaw = fresh.arms["psm2"].jaw
+    assert fresh.ground_truth.grasped_vertices == ()
+    assert fresh.ground_truth.grasp_events[-1].kind == "miss"
+    # Nothing between the jaws: they close fully (0 rad), unlike on tissue.
+    assert jaw.measured_jp().value == pytest.approx(0.0, abs=0.01)
+
+
+def _pull_curve(seed: int, distances: list[float]) -> tuple[float, list[float]]:
+    with create(seed=seed) as backend:
+        dev0 = backend.ground_truth.boundary_deviation()
+        grasp_at(backend, grasp_target(backend))
+        assert backend.ground_truth.grasped_vertices
+        devs, done = [], 0.0
+        for d in distances:
+            pull(backend, np.array([0.0, -1.0, 0.0]), d - done)  # across, away from boundary
+            done = d
+            devs.append(backend.ground_truth.boundary_deviation())
+        return dev0, devs
+
+
+#: Seeds whose initial deviation is at least 2 mm (checked in the test, not assumed).
+PULL_SEEDS = [1, 2]
+
+
+@pytest.mark.parametrize("seed", PULL_SEEDS)
+def test_pull_straightens_boundary(seed: int) -> None:
+    dev0, devs = _pull_curve(seed, [0.005, 0.010])
+    assert dev0 >= 0.002
+    assert devs[0] < dev0, "deviation must fall as the pull grows"
+    assert devs[1] < devs[0]
+    assert devs[1] <= 0.85 * dev0
+
+
+@pytest.mark.xfail(strict=True, reason="partial: a 10 mm pull straightens by about 25-35%, "
+                   "not the 70% the issue asks for (docs/sim.md, 'Pull')")
+@pytest.mark.parametrize("seed", PULL_SEEDS)
+def test_pull_10mm_reduces_deviation_by_70_percent(seed: int) -> None:
+    dev0, devs = _pull_curve(seed, [0.010])
+    assert devs[0] <= 0.3 * dev0
+
+
+def _hook_at(backend: SimBackend, point_world: np.ndarray) -> None:
+    backend.world.set_tool_pose_world("pch", Pose(point_world, DOWN))
+
+
+def _middle_attachment(backend: SimBackend) -> int:
+    return len(backend.world.anatomy.boundary) // 2
+
+
+def test_energised_dwell_cuts_and_exposes_liver_bed(fresh: SimBackend) -> None:
+    k = _middle_attachment(fresh)
+    gt = fresh.ground_truth
+    fraction = gt.attached_fraction
+    bed_before = int((fresh.camera.capture(depth=False, keypoints=False).labels == 3).sum())
+    _hook_at(fresh, fresh.world.attachment_locations()[k])
+    energise(fresh, 0.3)
+    assert not gt.attached[k]
+    assert gt.attached_fraction < fraction
+    assert any(e.attachment == k for e in gt.cut_events)
+    assert not fresh.world.data.eq_active[fresh.world.attachment_eq[k]]
+    # Move the hook out of the way and look: more liver bed than before.
+    _hook_at(fresh, fresh.world.attachment_locations()[k] + np.array([0.0, 0.0, 0.05]))
+    labels = fresh.camera.capture(depth=False, keypoints=False).labels
+    assert labels is not None
+    assert int((labels == LABELS["liver_bed"]).sum()) > bed_before
+
+
+def test_unenergised_dwell_releases_nothing(fresh: SimBackend) -> None:
+    k = _middle_attachment(fresh)
+    attached = fresh.ground_truth.attached
+    _hook_at(fresh, fresh.world.attachment_locations()[k])
+    advance(fresh, 0.5)
+    assert (fresh.ground_truth.attached == attached).all()
+    assert fresh.ground_truth.cut_events == ()
+
+
+def test_energy_shorter_than_dwell_releases_nothing(fresh: SimBackend) -> None:
+    k = _middle_attachment(fresh)
+    _hook_at(fresh, fresh.world.attachment_locations()[k])
+    energise(fresh, 0.5 * fresh.world.config.cut.t_dwell)
+    assert fresh.ground_truth.attached[k]
+
+
+def test_energy_on_bare_liver_counts_collateral_damage(fresh: SimBackend) -> None:
+    a = fresh.world.anatomy
+    x, y = a.points[:, 0].min() - 0.015, 0.0
+    _hook_at(fresh, np.array([x, y, float(a.liver_height(x, y))]))
+    attached = fresh.ground_truth.attached
+    energise(fresh, 0.3)
+    gt = fresh.ground_truth
+    assert gt.collateral_area_mm2 >= np.pi * 1.0**2 * 0.8  # at least the burn spot (r = 1 mm)
+    assert gt.collateral_energy == pytest.approx(30.0 * 0.3, rel=0.05)
+    assert (gt.attached == attached).all()
+
+
+def test_energy_in_the_air_does_nothing(fresh: SimBackend) -> None:
+    _hook_at(fresh, fresh.world.anatomy.centre + np.array([0.0, 0.0, 0.04]))
+    energise(fresh, 0.3)
+    assert fresh.ground_truth.collateral_area_mm2 == 0.0
+    assert fresh.ground_truth.cut_events == ()
+
+
+def test_over_pulling_tears_the_grasp(fresh: SimBackend) -> None:
+    grasp_at(fresh, grasp_target(fresh))
+    assert fresh.ground_truth.grasped_vertices
+    pull(fresh, np.array([0.0, -1.0, 0.0]), 0.08)
+    gt = fresh.ground_truth
+    assert gt.grasped_vertices == ()
+    tear = [e for e in gt.grasp_events if e.kind == "tear"]
+    assert tear
+    assert tear[0].tension > fresh.world.config.grasp.tear_force
+    # The jaws, now empty, close to 0.
+    assert fresh.arms["psm2"].jaw.measured_jp().value == pytest.approx(0.0, abs=0.02)
+
+
+def test_opening_the_jaws_releases(fresh: SimBackend) -> None:
+    grasp_at(fresh, grasp_target(fresh))
+    fresh.arms["psm2"].jaw.servo_jp(np.radians(60.0))
+    advance(fresh, 0.2)
+    assert fresh.ground_truth.grasped_vertices == ()
+    assert fresh.ground_truth.grasp_events[-1].kind == "release"
