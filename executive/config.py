@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from executive.energy import EnergyLimits
 from executive.motion import MotionLimits
 from executive.supervisor import Autonomy
-from executive.tree.units import Duration, Frequency
+from executive.tree.units import Duration, Frequency, Length
 from executive.yamlconfig import load_model
 
 
@@ -27,6 +27,14 @@ class ArmConfig(_Strict):
 
     tool: str = Field(description="expected tool (readiness refuses another), e.g. fbf or pch")
     limits: MotionLimits = Field(default_factory=MotionLimits)
+    instrument: str | None = Field(
+        default=None, description="perception's instrument for this tool (default: the tool)"
+    )
+    anchor_offset: tuple[Length, Length, Length] | None = Field(
+        default=None,
+        description="tracked anchor keypoint in the tool frame (default: per tool, "
+        "executive.visual.DEFAULT_ANCHOR_OFFSETS)",
+    )
 
 
 class BackendConfig(_Strict):
@@ -42,6 +50,10 @@ class RunConfig(_Strict):
     autonomy: Autonomy = Autonomy.SUPERVISED
     auto_confirm: bool = False
     max_duration: Duration = Field(default=900.0, gt=0)
+    visual_correction: bool = Field(
+        default=True,
+        description="correct kinematic bias from tracked tips (--no-visual-correction)",
+    )
     hardware_armed: bool = Field(
         default=False, description="real hardware needs this and a runtime confirmation (§8.13)"
     )

@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 
     from executive.energy import EnergyController
     from executive.motion import ArmDriver
+    from executive.visual import VisualCorrection
 
 
 @dataclass
@@ -60,6 +61,8 @@ class Runtime:
     supervisor: Supervisor | None = None
     #: Anything backend-specific a skill may need (e.g. the twin's ground truth for metrics).
     extras: dict[str, Any] = field(default_factory=dict)
+    #: Per arm, the vision-based correction of its kinematic bias (executive.visual).
+    visual: dict[str, VisualCorrection] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._nodes: dict[str, py_trees.behaviour.Behaviour] = {}
@@ -194,6 +197,8 @@ class Runtime:
         """Copy the newest Scene onto the blackboard: every node of one tick sees the same."""
         scene = self.perception.latest() if self.perception is not None else None
         self.blackboard.write(SCENE_KEY, scene, "runner")
+        for correction in self.visual.values():
+            correction.update(scene)
         return scene
 
     @property

@@ -33,6 +33,7 @@ from executive.runner import Monitor, Runner
 from executive.runtime import Runtime
 from executive.supervisor import Autonomy, RunState, Supervisor
 from executive.tree.loader import LoadedTree, load_tree
+from executive.visual import DEFAULT_ANCHOR_OFFSETS, VisualCorrection
 
 #: Per-tick chatter that stays in events.jsonl but would drown the console.
 _CONSOLE_QUIET = frozenset(
@@ -135,6 +136,16 @@ class Session:
             for name, arm_config in config.arms.items()
         }
         runtime.arms = drivers
+        runtime.visual = {
+            name: VisualCorrection(
+                drivers[name],
+                arm_config.instrument or arm_config.tool,
+                arm_config.anchor_offset or DEFAULT_ANCHOR_OFFSETS.get(arm_config.tool,
+                                                                       (0.0, 0.0, 0.0)),
+                enabled=config.visual_correction,
+            )
+            for name, arm_config in config.arms.items()
+        }
         supervisor = Supervisor(
             runtime.make_safe,
             runtime.release,

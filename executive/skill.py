@@ -92,6 +92,22 @@ class ArmHandle:
     def hold(self) -> None:
         self._driver.hold(self._skill.node_id)
 
+    @property
+    def correction(self) -> Any:
+        """The arm's visual correction, or None when the run has none for it."""
+        return self._skill.runtime.visual.get(self._name)
+
+    def true_pose(self) -> Pose:
+        """Best estimate of the tool's true camera-frame pose: kinematics + estimated bias."""
+        correction = self.correction
+        return self.measured_cp() if correction is None else correction.true_tip()
+
+    def servo_to(self, target: Pose, max_speed: float | None = None) -> Pose:
+        """Servo so that the *true* tool point goes to ``target`` (visually corrected)."""
+        correction = self.correction
+        goal = target if correction is None else correction.command_for(target)
+        return self.servo_cp(goal, max_speed=max_speed)
+
     def measured_cp(self) -> Pose:
         """Kinematic tool pose in the camera frame."""
         pose: Pose = self._driver.measured_cp_camera().value

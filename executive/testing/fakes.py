@@ -161,8 +161,11 @@ class FakeArm:
     * ``servo_cp``/``move_cp`` set the setpoint; without ``lag`` the tool is there at the next
       measurement, with ``lag`` (a time constant, seconds) it approaches the setpoint as a
       first-order system on the injected clock.
-    * ``bias`` models a kinematic error: ``measured_cp`` reports ``bias ∘ true pose``, while
-      :meth:`true_cp` gives the pose the tool really has (what vision would see).
+    * ``bias`` models a kinematic error as on a real arm: commands and measurements live in the
+      same (kinematic) frame — the arm servos its kinematic pose to the goal and
+      ``measured_cp`` reports it — while the tool really is at ``bias⁻¹ ∘ measured``
+      (:meth:`true_cp`, what vision sees). So ``measured = bias ∘ true`` always holds, and a
+      goal commanded from raw kinematics is missed by the bias.
     * Fault injection: :meth:`fault` (FAULT, stops moving), :meth:`disable` (DISABLED),
       :meth:`freeze` (measurements stop updating — pose and stamp — as when the CRTK stream
       stalls). Commands received while not ENABLED are recorded with ``accepted=False`` and
@@ -199,7 +202,7 @@ class FakeArm:
         self._tool = tool
         self._jaw = jaw if jaw is not None else FakeJaw(clock)
         self._lock = threading.Lock()
-        self._true = pose
+        self._kinematic = pose
         self._setpoint = pose
         self._setpoint_stamp = clock.now()
         self._last_update = clock.now()
@@ -234,9 +237,9 @@ class FakeArm:
         with self._lock:
             if self._frozen is not None:
                 pose, stamp = self._frozen
-                return Stamped(self.bias @ pose, stamp)
+                return Stamped(pose, stamp)
             self._advance()
-            return Stamped(self.bias @ self._true, self._clock.now())
+            return Stamped(self._kinematic, self._clock.now())
 
     def setpoint_cp(self) -> Stamped[Pose]:
         with self._lock:
@@ -259,7 +262,7 @@ class FakeArm:
             accepted = self._state is OperatingState.ENABLED
             self.commands.append(ArmCommand(self._clock.now(), "hold", None, accepted))
             if accepted:
-                self._setpoint = self._true
+                self._setpoint = self._kinematic
                 self._setpoint_stamp = self._clock.now()
 
     # ---------------------------------------------------------------- test controls
@@ -268,7 +271,7 @@ class FakeArm:
         """Where the tool really is (no bias), base frame."""
         with self._lock:
             self._advance()
-            return self._true
+            return self.bias.inverse() @ self._kinematic
 
     @property
     def servo_goals(self) -> list[Pose]:
@@ -295,7 +298,7 @@ class FakeArm:
         """Measurements stop updating (pose and stamp), as when the CRTK stream stalls."""
         with self._lock:
             self._advance()
-            self._frozen = (self._true, self._clock.now())
+            self._frozen = (self._kinematic, self._clock.now())
             self._jaw.frozen_at = self._clock.now()
 
     def unfreeze(self) -> None:
@@ -315,7 +318,7 @@ class FakeArm:
                 self._setpoint = goal
                 self._setpoint_stamp = now
                 if self.lag is None:
-                    self._true = goal
+                    self._kinematic = goal
             return goal
 
     def _set_state(self, state: OperatingState) -> None:
@@ -325,7 +328,7 @@ class FakeArm:
             self._state_stamp = self._clock.now()
             self._jaw.accepting = state is OperatingState.ENABLED
             if state is not OperatingState.ENABLED:
-                self._setpoint = self._true  # a stopped arm holds where it is
+                self._setpoint = self._kinematic  # a stopped arm holds where it is
 
     def _advance(self) -> None:
         """Integrate the first-order lag up to now (lock held)."""
@@ -335,10 +338,11 @@ class FakeArm:
         if self._state is not OperatingState.ENABLED or self.lag is None or dt <= 0:
             return
         alpha = 1.0 - math.exp(-dt / self.lag)
-        position = self._true.position + alpha * (self._setpoint.position - self._true.position)
-        rotvec = Rotation.from_matrix(self._true.rotation.T @ self._setpoint.rotation).as_rotvec()
-        rotation = self._true.rotation @ Rotation.from_rotvec(alpha * rotvec).as_matrix()
-        self._true = Pose(position, rotation)
+        here, goal = self._kinematic, self._setpoint
+        position = here.position + alpha * (goal.position - here.position)
+        rotvec = Rotation.from_matrix(here.rotation.T @ goal.rotation).as_rotvec()
+        rotation = here.rotation @ Rotation.from_rotvec(alpha * rotvec).as_matrix()
+        self._kinematic = Pose(position, rotation)
 
 
 # --------------------------------------------------------------------------------------------

@@ -45,6 +45,7 @@ from executive.supervisor import Autonomy, CommandSource, RunState, Supervisor
 from executive.testing.fakes import FakeArm, FakeEnergyUnit, FakeJaw
 from executive.testing.scenes import ScriptedPerception, make_scene
 from executive.tree.loader import LoadedTree, load_tree
+from executive.visual import DEFAULT_ANCHOR_OFFSETS, VisualCorrection
 from perception.scene import Scene
 
 #: Registration used by the rig: each arm's base frame is the camera frame shifted sideways,
@@ -93,6 +94,8 @@ class Rig:
         skills: Registry[Any] | None = None,
         conditions: Registry[Any] | None = None,
         directory: Path | None = None,
+        bias: Mapping[str, Pose] | None = None,
+        visual_correction: bool = True,
     ) -> Rig:
         """Write ``text`` to a tree file, load, validate and build it, and wire it up."""
         folder = directory or Path(tempfile.mkdtemp(prefix="surgex-rig-"))
@@ -103,7 +106,8 @@ class Rig:
         return cls.from_loaded(
             loaded, autonomy=autonomy, auto_confirm=auto_confirm, scenes=scenes,
             energy_limits=energy_limits, motion_limits=motion_limits, rate_hz=rate_hz,
-            monitors=monitors, skills=skills, conditions=conditions,
+            monitors=monitors, skills=skills, conditions=conditions, bias=bias,
+            visual_correction=visual_correction,
         )
 
     @classmethod
@@ -120,16 +124,20 @@ class Rig:
         monitors: Sequence[tuple[str, Monitor]] = (),
         skills: Registry[Any] | None = None,
         conditions: Registry[Any] | None = None,
+        bias: Mapping[str, Pose] | None = None,
+        visual_correction: bool = True,
     ) -> Rig:
+        """Wire ``loaded`` to fakes; ``bias`` per arm is a kinematic bias in its base frame."""
         clock = ManualClock()
+        bias = bias or {}
         events = MemorySink(clock.now)
         arms = {
             "psm1": FakeArm(clock, "PSM1", "pch",
                             pose=RIG_REGISTRATIONS["psm1"] @ Pose.from_translation(
-                                RIG_START["psm1"])),
+                                RIG_START["psm1"]), bias=bias.get("psm1")),
             "psm2": FakeArm(clock, "PSM2", "fbf", jaw=FakeJaw(clock),
                             pose=RIG_REGISTRATIONS["psm2"] @ Pose.from_translation(
-                                RIG_START["psm2"])),
+                                RIG_START["psm2"]), bias=bias.get("psm2")),
         }
         unit = FakeEnergyUnit(clock, watchdog=0.2)
         energy = EnergyController(unit, clock, energy_limits or EnergyLimits(), events)
@@ -150,6 +158,11 @@ class Rig:
             for name, arm in arms.items()
         }
         runtime.arms = drivers
+        runtime.visual = {
+            name: VisualCorrection(driver, driver_tool, DEFAULT_ANCHOR_OFFSETS["fbf"],
+                                   enabled=visual_correction)
+            for (name, driver), driver_tool in zip(drivers.items(), ("pch", "fbf"), strict=True)
+        }
         supervisor = Supervisor(runtime.make_safe, runtime.release, autonomy=autonomy,
                                 auto_confirm=auto_confirm, events=events)
         built = build_tree(loaded, skills=skills, conditions=conditions)
