@@ -27,6 +27,7 @@ from executive.blackboard import Blackboard
 from executive.builder import BuiltTree, build_tree
 from executive.config import RunConfig
 from executive.energy import EnergyController
+from executive.metrics import GroundTruthSource, MetricsCollector
 from executive.motion import ArmDriver
 from executive.recorder import Recorder, config_hash
 from executive.runner import Monitor, Runner
@@ -72,6 +73,7 @@ class Session:
     out: Path | None
     seed: int
     built: BuiltTree
+    metrics: MetricsCollector
     summary: dict[str, Any] = field(default_factory=dict)
     started_at: float = 0.0
 
@@ -155,6 +157,13 @@ class Session:
         )
         built = build_tree(loaded)
         runner = Runner(built, runtime, supervisor, rate_hz=config.rate_hz, monitors=monitors)
+        truth = runtime.extras.get("ground_truth")
+        metrics = MetricsCollector(
+            runtime,
+            instruments={name: a.instrument or a.tool for name, a in config.arms.items()},
+            ground_truth=truth if isinstance(truth, GroundTruthSource) else None,
+        )
+        runner.on_tick = lambda _runner: metrics.on_tick()
         recorder.event(
             "run.start",
             tree=str(loaded.path),
@@ -167,7 +176,7 @@ class Session:
             argv=sys.argv,
         )
         return cls(loaded, config, backend, runtime, supervisor, runner, recorder, out, seed,
-                   built, started_at=clock.now())
+                   built, metrics, started_at=clock.now())
 
     def run(self) -> RunState:
         try:
@@ -177,6 +186,9 @@ class Session:
             self.summary = self._summary()
             self.recorder.event("run.end", **self.summary)
             if self.out is not None:
+                metrics = self.summary["metrics"]
+                (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+            if self.out is not None:
                 (self.out / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
             self.recorder.close()
             self.backend.close()
@@ -184,7 +196,10 @@ class Session:
 
     def _summary(self) -> dict[str, Any]:
         stats = self.runtime.energy.stats
+        metrics = self.metrics.summary(self.supervisor.state.value,
+                                       self.supervisor.operator_interventions)
         return {
+            "metrics": metrics,
             "outcome": self.supervisor.state.value,
             "reason": self.supervisor.reason,
             "duration_s": round(self.runtime.clock.now() - self.started_at, 4),

@@ -1,0 +1,208 @@
+"""Run metrics, measured the way the paper measures them (Table IV), and beyond.
+
+Per round (a pass of a ``repeat`` node, DESIGN §7):
+
+* ``rmse_mm`` — the boundary's consistency: every boundary point of every Scene during the
+  round, a smoothing cubic spline fitted to them (parametrised along their principal axis),
+  and the RMSE of the points about it. The paper: "We fitted a cubic spline to the recorded
+  boundary points … computing the residual mean squared error (RMSE) between the points and the
+  fitted curve."
+* ``distance_mm`` — the PCH's travel during the round (sum of tick-to-tick displacements of its
+  estimated true tip).
+* ``duration_s`` — run-clock time of the round.
+
+Overall: ``rounds``, ``energy_on_s``, ``operator_interventions``, ``outcome``, and from a ground
+truth when the backend has one (the twin): ``separation_fraction`` (1 − attached fraction),
+``collateral_mm2``, and ``tip_error_mm`` — the mean distance between the tip the *executive*
+believes (kinematics + estimated bias, or raw kinematics with ``--no-visual-correction``) and
+the true tip: the error that decides where the hook actually cuts. ``tracked_tip_error_mm`` is
+vision's own error, for comparison. Metrics that need ground truth are ``null`` without it;
+none is ever estimated from something else.
+
+The collector runs after every tick (``Runner.on_tick``); it only reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+from scipy.interpolate import make_smoothing_spline
+
+from executive.geometry import Pose
+from executive.runtime import Runtime
+from perception.scene import Scene
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@runtime_checkable
+class GroundTruthSource(Protocol):
+    """What the metrics read from a backend's ground truth (the twin provides it)."""
+
+    @property
+    def attached_fraction(self) -> float: ...
+
+    @property
+    def collateral_area_mm2(self) -> float: ...
+
+    def instrument_pose(self, tool: str) -> Pose: ...
+
+
+def spline_rmse(points: npt.ArrayLike) -> float | None:
+    """RMSE of ``points`` (N, 3) about a smoothing cubic spline along their principal axis.
+
+    The smoothing is chosen by generalised cross-validation (scipy), so the spline follows the
+    boundary's shape but not the scatter between Scenes. ``None`` for fewer than 8 points.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) < 8:
+        return None
+    centred = p - p.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    t = centred @ vt[0]
+    order = np.argsort(t, kind="stable")
+    t, p = t[order], p[order]
+    # make_smoothing_spline needs strictly increasing abscissae: merge exact ties.
+    keep = np.concatenate([[True], np.diff(t) > 1e-9])
+    if keep.sum() < 8:
+        return None
+    # Unit-scale abscissa and centred values: the smoothing parameter search is numerically
+    # fragile on millimetre-spaced abscissae in metres.
+    span = float(t[-1] - t[0]) or 1.0
+    s = (t - t[0]) / span
+    mean = p.mean(axis=0)
+    residuals = np.zeros_like(p)
+    for axis in range(3):
+        # fit on the distinct abscissae; every point, duplicates included, counts in the RMSE
+        values = (p[:, axis] - mean[axis]) / span
+        spline = make_smoothing_spline(s[keep], values[keep])
+        residuals[:, axis] = (values - spline(s)) * span
+    return float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
+
+
+@dataclass
+class RoundRecord:
+    index: int
+    label: str
+    start: float
+    end: float | None = None
+    boundary_points: list[FloatArray] = field(default_factory=list)
+    distance: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        points = np.concatenate(self.boundary_points) if self.boundary_points else np.zeros((0, 3))
+        rmse = spline_rmse(points)
+        return {
+            "round": self.index,
+            "rmse_mm": None if rmse is None else round(rmse * 1e3, 4),
+            "distance_mm": round(self.distance * 1e3, 3),
+            "duration_s": None if self.end is None else round(self.end - self.start, 3),
+            "boundary_samples": len(points),
+        }
+
+
+class MetricsCollector:
+    """Collects per-round and overall metrics from a running executive.
+
+    Args:
+        runtime: the run's runtime (Scenes, arms, visual corrections, energy, rounds).
+        dissect_arm: the arm whose travel is the round's distance (PCH, ``psm1``).
+        instruments: arm name → instrument name, for tip errors.
+        ground_truth: the backend's ground truth, if it has one.
+    """
+
+    def __init__(
+        self,
+        runtime: Runtime,
+        *,
+        dissect_arm: str = "psm1",
+        instruments: dict[str, str] | None = None,
+        ground_truth: GroundTruthSource | None = None,
+    ) -> None:
+        self.runtime = runtime
+        self.dissect_arm = dissect_arm
+        self.instruments = instruments or {"psm1": "pch", "psm2": "fbf"}
+        self.ground_truth = ground_truth
+        self.rounds: list[RoundRecord] = []
+        self._last_scene: float | None = None
+        self._last_tip: FloatArray | None = None
+        self._tip_errors: list[float] = []
+        self._tracked_errors: list[float] = []
+        runtime.add_round_listener(self._on_round)
+
+    def _on_round(self, index: int, label: str) -> None:
+        now = self.runtime.clock.now()
+        if self.rounds and self.rounds[-1].end is None:
+            self.rounds[-1].end = now
+        self.rounds.append(RoundRecord(index, label, now))
+        self._last_tip = self._estimated_tip(self.dissect_arm)  # travel counts from here
+
+    def close_round(self) -> None:
+        if self.rounds and self.rounds[-1].end is None:
+            self.rounds[-1].end = self.runtime.clock.now()
+
+    def on_tick(self) -> None:
+        scene = self.runtime.scene
+        current = self.rounds[-1] if self.rounds and self.rounds[-1].end is None else None
+        new_scene = scene is not None and scene.stamp != self._last_scene
+        if new_scene and scene is not None:
+            self._last_scene = scene.stamp
+            if current is not None and scene.has_boundary:
+                current.boundary_points.append(np.array(scene.boundary_points))
+            self._record_tip_errors(scene)
+        tip = self._estimated_tip(self.dissect_arm)
+        if tip is not None:
+            if current is not None and self._last_tip is not None:
+                current.distance += float(np.linalg.norm(tip - self._last_tip))
+            self._last_tip = tip
+
+    def _estimated_tip(self, arm: str) -> FloatArray | None:
+        correction = self.runtime.visual.get(arm)
+        if correction is not None:
+            return np.asarray(correction.true_tip().position, dtype=np.float64)
+        driver = self.runtime.arms.get(arm)
+        if driver is None:
+            return None
+        return np.asarray(driver.measured_cp_camera().value.position, dtype=np.float64)
+
+    def _record_tip_errors(self, scene: Scene) -> None:
+        if self.ground_truth is None:
+            return
+        instrument = self.instruments.get(self.dissect_arm, "pch")
+        true_tip = self.ground_truth.instrument_pose(instrument).position
+        believed = self._estimated_tip(self.dissect_arm)
+        if believed is not None:
+            self._tip_errors.append(float(np.linalg.norm(believed - true_tip)))
+        correction = self.runtime.visual.get(self.dissect_arm)
+        tracked = correction.tracked(scene) if correction is not None else None
+        if tracked is not None and correction is not None:
+            true_anchor = self.ground_truth.instrument_pose(instrument).apply(
+                correction.anchor_offset
+            )
+            self._tracked_errors.append(float(np.linalg.norm(tracked - true_anchor)))
+
+    def summary(self, outcome: str, operator_interventions: int) -> dict[str, Any]:
+        self.close_round()
+        gt = self.ground_truth
+        rounds = [r.summary() for r in self.rounds]
+        rmses = [r["rmse_mm"] for r in rounds if r["rmse_mm"] is not None]
+        return {
+            "outcome": outcome,
+            "rounds": len(self.rounds),
+            "per_round": rounds,
+            "mean_rmse_mm": round(float(np.mean(rmses)), 4) if rmses else None,
+            "separation_fraction": None if gt is None else round(1.0 - gt.attached_fraction, 4),
+            "collateral_mm2": None if gt is None else round(gt.collateral_area_mm2, 3),
+            "energy_on_s": round(self.runtime.energy.stats.total_on, 4),
+            "tip_error_mm": _mean_mm(self._tip_errors),
+            "tracked_tip_error_mm": _mean_mm(self._tracked_errors),
+            "operator_interventions": operator_interventions,
+        }
+
+
+def _mean_mm(values: list[float]) -> float | None:
+    return round(float(np.mean(values)) * 1e3, 3) if values else None

@@ -1,0 +1,58 @@
+"""Metrics as the paper defines them (Table IV)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from executive.metrics import MetricsCollector, spline_rmse
+from executive.testing import Rig
+
+
+def curve(n: int = 200) -> np.ndarray:
+    x = np.linspace(-0.02, 0.02, n)
+    return np.column_stack([x, 0.002 * np.sin(x / 0.01), np.full(n, 0.1)])
+
+
+def test_points_on_a_smooth_curve_have_almost_no_rmse() -> None:
+    rmse = spline_rmse(curve())
+    assert rmse is not None
+    assert rmse < 2e-5
+
+
+def test_scatter_about_the_curve_is_what_the_rmse_measures() -> None:
+    rng = np.random.default_rng(0)
+    sigma = 3e-4
+    points = np.concatenate([curve() + rng.normal(0, sigma, (200, 3)) for _ in range(5)])
+    rmse = spline_rmse(points)
+    assert rmse == pytest.approx(sigma * np.sqrt(3), rel=0.15)
+
+
+def test_too_few_points_give_no_rmse_rather_than_a_number() -> None:
+    assert spline_rmse(curve(5)) is None
+    assert spline_rmse(np.full((20, 3), np.nan)) is None
+
+
+def test_rounds_are_recorded_with_duration_distance_and_boundary_samples() -> None:
+    rig = Rig.from_yaml("""
+name: t
+version: 1
+root:
+  repeat:
+    count: 2
+    child:
+      timeout:
+        duration: 5 s
+        child: {skill: move_to, params: {arm: psm1, target: [14 mm, 0, 95 mm], speed: 5 mm/s}}
+""")
+    metrics = MetricsCollector(rig.runtime)
+    rig.runner.on_tick = lambda _runner: metrics.on_tick()
+    rig.start().tick_until(lambda r: r.state.terminal)
+    summary = metrics.summary(rig.state.value, rig.supervisor.operator_interventions)
+    assert summary["rounds"] == 2
+    first, second = summary["per_round"]
+    assert first["distance_mm"] == pytest.approx(4.0, abs=0.6)  # 10 mm -> 14 mm
+    assert second["distance_mm"] < 0.6  # already there on the second pass
+    assert first["duration_s"] > second["duration_s"]
+    assert first["boundary_samples"] > 0
+    assert summary["separation_fraction"] is None  # no ground truth: no number
