@@ -101,8 +101,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         overrides["autonomy"] = args.autonomy
     if args.auto_confirm:
         overrides["auto_confirm"] = True
+    backend = config.backend
     if args.backend:
-        overrides["backend"] = config.backend.model_copy(update={"type": args.backend})
+        backend = backend.model_copy(update={"type": args.backend})
+    backend_options = dict(backend.options)
+    if args.perception:
+        backend_options["perception"] = args.perception
+    if args.bias_mm is not None:
+        backend_options["bias_mm"] = args.bias_mm
+    if backend is not config.backend or backend_options != backend.options:
+        overrides["backend"] = backend.model_copy(update={"options": backend_options})
+    if args.no_visual_correction:
+        overrides["visual_correction"] = False
     if args.max_duration is not None:
         overrides["max_duration"] = args.max_duration
     if overrides:
@@ -165,6 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="confirm every checkpoint automatically (unattended runs, CI)")
     p.add_argument("--backend", help="override the config's backend type (e.g. sim, fake)")
     p.add_argument("--max-duration", type=float, metavar="S")
+    p.add_argument("--perception", help="perception backend of the twin (oracle, builtin)")
+    p.add_argument("--bias-mm", type=float, metavar="MM",
+                   help="kinematic bias of the twin's arms (the paper's ablation)")
+    p.add_argument("--no-visual-correction", action="store_true",
+                   help="drive on raw kinematics (the paper's ablation)")
     p.add_argument("--arm-hardware", action="store_true",
                    help="runtime confirmation that real hardware may be driven (§8.13)")
     p.set_defaults(func=_cmd_run)
