@@ -19,9 +19,11 @@ tissue:
   damping: 0.002                  # s (Rayleigh)
   vertex_radius: "0.8 mm"
   friction: 0.3
-  attachment_stiffness: 2.0e3     # 1/s², connective attachments (MuJoCo solref -stiffness)
+  attachment_slack: "10 mm"       # connective links: at most this much slack (tension-only)
+  attachment_length: "3 mm"       # link rest length (longer where the interface bulges more)
+  attachment_timeconst: "4 ms"   # a taut link's compliance (MuJoCo solref of its limit)
   attachment_damping_ratio: 1.0
-  firm_neck_attachments: 2
+  firm_neck_attachments: 1
 grasp:
   max_vertices: 4
   half_width: "2.5 mm"

@@ -52,6 +52,9 @@ class Anatomy:
         camera_position, camera_rotation: left camera in the world, OpenCV optical axes
             (columns: x right, y down, z forward).
         light_position, light_direction, light_diffuse: the endoscope's light.
+        anchors: (nu, 3) per boundary vertex, where its connective link meets the liver
+            (a firm attachment's anchor is the vertex's rest position).
+        link_length: (nu,) rest length of each connective link (0 for firm attachments).
     """
 
     seed: int
@@ -77,6 +80,8 @@ class Anatomy:
     light_direction: FloatArray
     light_diffuse: float
     target_deviation: float
+    anchors: FloatArray
+    link_length: FloatArray
 
     def liver_height(self, x: npt.ArrayLike, y: npt.ArrayLike) -> FloatArray:
         """Height of the liver surface at world (x, y)."""
@@ -125,6 +130,46 @@ def _texture(rng: np.random.Generator, size: int, base: FloatArray) -> npt.NDArr
         line = np.abs(v - (b + 0.08 * np.sin(2 * np.pi * c * u + a)))
         img *= (1.0 - 0.25 * np.exp(-((line / 0.004) ** 2)))[:, :, None]
     return np.asarray(np.clip(img * 255.0, 0, 255), dtype=np.uint8)
+
+
+def _connective_links(
+    config: SimConfig, edge: FloatArray, firm: tuple[bool, ...], radius: float
+) -> tuple[FloatArray, FloatArray]:
+    """Anchors on the liver and rest lengths of the slack, tension-only connective links.
+
+    In the liver's tangent plane, ``n`` is the outward normal of the edge's best-fit line
+    (toward the liver side of the interface) and ``e_k`` each edge vertex's offset along it.
+    The areolar tissue's slack is at most ``attachment_slack``: the links are laid out so that,
+    pulled away from the liver (along -n), each vertex goes taut at offset
+    ``min(e_k, e_max - slack)`` -- the straight attachment line of the liver bed, reached by
+    every vertex that bulges beyond it; a vertex already inside it is taut at rest. Each link
+    runs along ``n`` from that taut point over the rest length ``attachment_length`` (or
+    longer where a bulging vertex would otherwise lie beyond its anchor), so at rest every
+    link is slack or just taut and the rest shape is exactly the generated anatomy.
+    """
+    t = config.tissue
+    xy = edge[:, :2]
+    mean = xy.mean(axis=0)
+    _, _, vt = np.linalg.svd(xy - mean, full_matrices=False)
+    along = vt[0]
+    normal = np.array([-along[1], along[0]])
+    if normal[1] < 0:  # outward: the interface is on the gallbladder's +y side
+        normal = -normal
+    e = (xy - mean) @ normal
+    line = max(float(e.min()), float(e.max()) - t.attachment_slack)
+    taut = np.minimum(e, line)
+    # A bulging vertex at e lies within the rest length of its anchor at taut + length.
+    length = max(t.attachment_length, 0.5 * float((e - taut).max()) * 1.05)
+    anchor_xy = xy + np.outer(taut + length - e, normal)
+    anchor_z = np.sqrt(radius**2 - np.square(anchor_xy).sum(axis=1)) - radius
+    anchors = np.column_stack([anchor_xy, anchor_z])
+    # The vertex rests on the liver (its radius above it): the 3D rest length includes that.
+    rise = edge[:, 2] - (np.sqrt(radius**2 - np.square(xy).sum(axis=1)) - radius)
+    lengths = np.sqrt(length**2 + np.square(rise))
+    firm_mask = np.asarray(firm, dtype=bool)
+    anchors[firm_mask] = edge[firm_mask]
+    lengths[firm_mask] = 0.0
+    return np.asarray(anchors, dtype=np.float64), np.asarray(lengths, dtype=np.float64)
 
 
 def generate(config: SimConfig, seed: int) -> Anatomy:
@@ -177,6 +222,8 @@ def generate(config: SimConfig, seed: int) -> Anatomy:
     boundary = tuple(int(idx[i, nv - 1]) for i in range(nu))
     n_firm = config.tissue.firm_neck_attachments
     firm = tuple(i >= nu - n_firm for i in range(nu))
+
+    anchors, link_length = _connective_links(config, flat[list(boundary)], firm, radius)
 
     # Liver: a rounded square patch of the sphere, textured.
     n = 25
@@ -246,4 +293,6 @@ def generate(config: SimConfig, seed: int) -> Anatomy:
         light_direction=light_direction,
         light_diffuse=_uniform(rng, 0.55, 0.85),
         target_deviation=target_dev,
+        anchors=anchors,
+        link_length=link_length,
     )

@@ -167,6 +167,7 @@ class SimStereoCamera:
         self._option.geomgroup[0] = self._option.geomgroup[VISIBLE_GROUP] = 1
         self._option.flexgroup[:] = 1
         self._option.sitegroup[:] = 0
+        self._option.tendongroup[:] = 0  # connective links are physics, not visuals
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._cam_left = mujoco.MjvCamera()
         self._cam_left.type = mujoco.mjtCamera.mjCAMERA_FIXED

@@ -76,12 +76,16 @@ class TissueConfig(_Model):
     damping: float = Field(0.002, ge=0, description="Rayleigh damping, s")
     vertex_radius: Length = 0.0008
     friction: float = Field(0.3, ge=0)
-    #: connective attachment stiffness, as the reference acceleration per metre (MuJoCo solref
-    #: given directly as -stiffness): the force per attachment is about mass·this·violation
-    attachment_stiffness: float = Field(2.0e3, gt=0)
+    #: connective (areolar) tissue: slack, tension-only links from the gallbladder's edge to
+    #: the liver bed; at most this much slack (a vertex bulging farther rests on a taut link)
+    attachment_slack: Length = 0.010
+    #: rest length of a connective link (longer where the interface bulges more)
+    attachment_length: Length = 0.003
+    #: a taut link's compliance: MuJoCo solref (time constant, damping ratio) of its limit
+    attachment_timeconst: Duration = 0.004
     attachment_damping_ratio: float = Field(1.0, gt=0)
     #: the neck end (cystic pedicle) is held firmly, as the cystic duct holds it
-    firm_neck_attachments: int = Field(2, ge=0)
+    firm_neck_attachments: int = Field(1, ge=0)
 
 
 class GraspConfig(_Model):

@@ -9,8 +9,10 @@ Physics that matter are real MuJoCo physics:
   Saint Venant–Kirchhoff membrane integrated implicitly by the ``discrete`` integrator;
   shell bending is left out because it cost more than all the rest of a step), colliding
   with the liver;
-* each boundary vertex is held to the liver by one soft ``connect`` equality (the connective
-  attachment), switched off at run time through ``eq_active`` when it is cut;
+* each boundary vertex is tied to the liver bed by a slack, tension-only connective link (a
+  spatial tendon with a length limit: a rope), released at run time by clearing its
+  ``tendon_limited`` when it is cut; the neck's firm attachments (the cystic pedicle) are
+  stiff ``connect`` equalities, released through ``eq_active``;
 * every vertex has an inactive ``connect`` equality to the FBF body: grasping activates the
   nearest few with the anchor set to where the vertex is inside the jaws at that instant.
 
@@ -65,16 +67,13 @@ def build_xml(anatomy: Anatomy, config: SimConfig) -> str:
     tissue, phys, cam = config.tissue, config.physics, config.camera
     colours = anatomy.colours
     spacing = anatomy.length / (anatomy.nu - 1)
-    stiffness = tissue.attachment_stiffness
-    damping = 2.0 * tissue.attachment_damping_ratio * np.sqrt(stiffness)
-    attachments = []
-    for k, vid in enumerate(anatomy.boundary):
-        # Firm (neck) attachments use a stiff default-style solref; the others are soft springs
-        # given directly as (-stiffness, -damping), i.e. the connective tissue's compliance.
-        solref = "0.01 1" if anatomy.firm[k] else f"{-stiffness:.6g} {-damping:.6g}"
-        attachments.append(
-            f'<connect name="att_{k}" body1="gb_{vid}" anchor="0 0 0" solref="{solref}"/>'
-        )
+    # Firm (neck) attachments: the cystic pedicle holds the vertex where it is (a stiff
+    # connect). The others are tension-only links, added as tendons in build_model.
+    attachments = [
+        f'<connect name="att_{k}" body1="gb_{vid}" anchor="0 0 0" solref="0.01 1"/>'
+        for k, vid in enumerate(anatomy.boundary)
+        if anatomy.firm[k]
+    ]
     grasps = [
         f'<connect name="grasp_{i}" body1="gb_{i}" body2="fbf" anchor="0 0 0" active="false" '
         f'solref="0.01 1"/>'
@@ -148,9 +147,37 @@ def build_xml(anatomy: Anatomy, config: SimConfig) -> str:
 """
 
 
+def _add_links(spec: mujoco.MjSpec, anatomy: Anatomy, config: SimConfig) -> None:
+    """One tension-only connective link per non-firm attachment: a spatial tendon from a site
+    on the edge vertex to a site on the liver, limited to ``[0, rest length]`` (a rope: no
+    force while slack, a stiff one-sided constraint once taut). Flexcomp vertex bodies exist
+    only once the XML is parsed, hence MjSpec."""
+    tissue = config.tissue
+    for k, vid in enumerate(anatomy.boundary):
+        if anatomy.firm[k]:
+            continue
+        spec.body(f"gb_{vid}").add_site(name=f"att_{k}_gb", group=HIDDEN_GROUP)
+        spec.worldbody.add_site(
+            name=f"att_{k}_liver", pos=anatomy.anchors[k].tolist(), group=HIDDEN_GROUP
+        )
+        tendon = spec.add_tendon(
+            name=f"att_{k}",
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+            range=[0.0, float(anatomy.link_length[k])],
+            group=HIDDEN_GROUP,
+            rgba=[0.0, 0.0, 0.0, 0.0],
+            width=0.0002,
+        )
+        tendon.solref_limit = [tissue.attachment_timeconst, tissue.attachment_damping_ratio]
+        tendon.wrap_site(f"att_{k}_gb")
+        tendon.wrap_site(f"att_{k}_liver")
+
+
 def build_model(anatomy: Anatomy, config: SimConfig) -> mujoco.MjModel:
-    """Compile the model for ``anatomy``; the liver texture is added through MjSpec."""
+    """Compile the model for ``anatomy``; the liver texture and the connective links are added
+    through MjSpec."""
     spec = mujoco.MjSpec.from_string(build_xml(anatomy, config))
+    _add_links(spec, anatomy, config)
     tex = anatomy.liver_texture
     texture = spec.add_texture(
         name="liver_tex",

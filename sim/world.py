@@ -15,7 +15,8 @@ Tissue models (all driven by MuJoCo state, the physics itself is MuJoCo's):
 * tear: when the grasp equalities' constraint force exceeds ``tear_force`` for ``tear_time``
   the grasp slips (equalities off).
 * cut: an attachment within ``r_cut`` of the energised PCH electrode for ``t_dwell`` of
-  continuous dwell is released (its equality off) and its liver-bed patch is shown.
+  continuous dwell is released (its link's limit or the pedicle's equality off) and its
+  liver-bed patch is shown.
 * collateral: energy delivered with the electrode on the liver and farther than
   ``collateral_exclusion`` from every attachment burns liver: the burnt area is rasterised on a
   grid of ``burn_cell`` and the delivered energy summed.
@@ -104,8 +105,17 @@ class SimWorld:
         def eq(name: str) -> int:
             return int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, name))
 
+        def tendon(name: str) -> int:
+            return int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, name))
+
         self.vertex_bodies = np.array([body(f"gb_{i}") for i in range(n_vertices)])
-        self.attachment_eq = np.array([eq(f"att_{k}") for k in range(len(self.anatomy.boundary))])
+        firm = self.anatomy.firm
+        n_att = len(self.anatomy.boundary)
+        #: per attachment: its connect equality (firm ones) or its tendon (links), else -1
+        self.attachment_eq = np.array([eq(f"att_{k}") if firm[k] else -1 for k in range(n_att)])
+        self.attachment_tendon = np.array(
+            [-1 if firm[k] else tendon(f"att_{k}") for k in range(n_att)]
+        )
         self.grasp_eq = np.array([eq(f"grasp_{i}") for i in range(n_vertices)])
         self.bed_geoms = np.array(
             [
@@ -113,7 +123,7 @@ class SimWorld:
                 for k in range(len(self.anatomy.boundary))
             ]
         )
-        self.anchors = self.model.eq_data[self.attachment_eq, 3:6].copy()  # world points
+        self.anchors = self.anatomy.anchors.copy()  # world points on the liver
         self._mocap = {
             name: int(m.body_mocapid[body(name)])
             for name in ("fbf", "fbf/shaft", "pch", "pch/shaft")
@@ -331,10 +341,19 @@ class SimWorld:
     def _cut(self, k: int, where: FloatArray, record: bool = True) -> None:
         self.attached[k] = False
         self._dwell[k] = 0.0
-        self.data.eq_active[self.attachment_eq[k]] = 0
+        if self.attachment_eq[k] >= 0:
+            self.data.eq_active[self.attachment_eq[k]] = 0
+        else:
+            self.model.tendon_limited[self.attachment_tendon[k]] = 0
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
         if record:
             self.cut_events.append(CutEvent(self.time, k, where.copy()))
+
+    def attachment_holds(self, k: int) -> bool:
+        """Whether attachment ``k``'s physics is still on (its equality or its link's limit)."""
+        if self.attachment_eq[k] >= 0:
+            return bool(self.data.eq_active[self.attachment_eq[k]])
+        return bool(self.model.tendon_limited[self.attachment_tendon[k]])
 
     def _burn(self, tip: FloatArray) -> None:
         c = self.config.cut

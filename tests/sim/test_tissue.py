@@ -64,8 +64,8 @@ def test_pull_straightens_boundary(seed: int) -> None:
     assert devs[1] <= 0.85 * dev0
 
 
-@pytest.mark.xfail(strict=True, reason="partial: a 10 mm pull straightens by about 25-35%, "
-                   "not the 70% the issue asks for (docs/sim.md, 'Pull')")
+@pytest.mark.xfail(strict=True, reason="partial: a 10 mm pull straightens by 50-60% (seeds "
+                   "0-7), not the 70% the issue asks for; docs/sim.md, 'Partial' explains why")
 @pytest.mark.parametrize("seed", PULL_SEEDS)
 def test_pull_10mm_reduces_deviation_by_70_percent(seed: int) -> None:
     dev0, devs = _pull_curve(seed, [0.010])
@@ -80,6 +80,22 @@ def _middle_attachment(backend: SimBackend) -> int:
     return len(backend.world.anatomy.boundary) // 2
 
 
+def test_connective_links_are_ropes_within_their_length() -> None:
+    with create(seed=1) as backend:
+        w = backend.world
+        links = w.attachment_tendon[w.attachment_tendon >= 0]
+        excess = w.data.ten_length[links] - w.model.tendon_range[links, 1]
+        # At rest each link is slack or just taut: the rest shape is the generated anatomy.
+        assert (excess <= 0.0005).all()
+        assert (excess < -0.002).sum() >= 3, "some of the edge hangs on slack links"
+        grasp_at(backend, grasp_target(backend))
+        pull(backend, np.array([0.0, -1.0, 0.0]), 0.010)
+        # Under the pull the taut links hold (a stiff rope, not a spring), slack ones pass.
+        excess = w.data.ten_length[links] - w.model.tendon_range[links, 1]
+        assert (excess <= 0.001).all()
+        assert (excess > -0.0005).sum() >= 2
+
+
 def test_energised_dwell_cuts_and_exposes_liver_bed(fresh: SimBackend) -> None:
     k = _middle_attachment(fresh)
     gt = fresh.ground_truth
@@ -90,7 +106,7 @@ def test_energised_dwell_cuts_and_exposes_liver_bed(fresh: SimBackend) -> None:
     assert not gt.attached[k]
     assert gt.attached_fraction < fraction
     assert any(e.attachment == k for e in gt.cut_events)
-    assert not fresh.world.data.eq_active[fresh.world.attachment_eq[k]]
+    assert not fresh.world.attachment_holds(k)
     # Move the hook out of the way and look: more liver bed than before.
     _hook_at(fresh, fresh.world.attachment_locations()[k] + np.array([0.0, 0.0, 0.05]))
     labels = fresh.camera.capture(depth=False, keypoints=False).labels
