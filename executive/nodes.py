@@ -290,6 +290,7 @@ class Repeat(_Decorator):
         self.until = until
         self.max_repetitions = max_repetitions
         self.passes = 0
+        self._round_open = False
 
     def initialise(self) -> None:
         self.passes = 0
@@ -298,7 +299,8 @@ class Repeat(_Decorator):
     def tick(self) -> Iterator[Behaviour]:
         if self.status is not Status.RUNNING:
             self.initialise()
-        if self.until is not None and self.passes == 0 and self.until.check(self.runtime).ok:
+        starting = self.passes == 0 and not self._round_open
+        if self.until is not None and starting and self.until.check(self.runtime).ok:
             yield from self._finish(Status.SUCCESS)  # nothing to do: already true
             return
         if not self._round_open:

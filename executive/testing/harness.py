@@ -158,6 +158,8 @@ class Rig:
             for name, arm in arms.items()
         }
         runtime.arms = drivers
+        # The fake scenes report each tool's control point as its tracked tip, so the anchor
+        # offset is zero for both tools here (the twin's PCH anchor is not its control point).
         runtime.visual = {
             name: VisualCorrection(driver, driver_tool, DEFAULT_ANCHOR_OFFSETS["fbf"],
                                    enabled=visual_correction)

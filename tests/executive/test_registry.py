@@ -42,7 +42,8 @@ def test_an_unknown_name_gets_the_nearest_names_and_the_list() -> None:
         registry.skills.get("energise")
     assert info.value.suggestions[0] == "energize"
     assert "did you mean 'energize'" in str(info.value)
-    assert "Known skills: confirm, energize" in str(info.value)
+    assert "Known skills: " in str(info.value)
+    assert "confirm, energize" in str(info.value)
 
 
 def test_a_class_without_a_params_model_is_refused() -> None:

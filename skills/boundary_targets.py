@@ -1,0 +1,198 @@
+"""Online target selection along the gallbladder/liver boundary (paper, Section III-D).
+
+Pure functions over arrays, so the rule can be tested on synthetic boundaries without a robot:
+
+* :func:`first_target` — the first point of the boundary, which perception orders clockwise
+  from the centre;
+* :func:`select_next_target` — on reaching a target, the *furthest* boundary point within
+  ``lookahead`` (1 cm) of the tip, more than ``min_distance`` (1 mm) away and within ``cone``
+  (60°) of the direction of motion; ``None`` when there is none, which ends the round ("no
+  boundary point sufficiently distant");
+* :func:`boundary_direction` — the local direction of the boundary near a point, oriented to
+  agree with the direction of motion (or, with none yet, with the boundary's own order);
+* :func:`target_problem` — the safety check of DESIGN §8.5, run on every target before the
+  hook moves toward it: ≤ 10 mm from the tip and within ±60° of the boundary direction;
+* :func:`distance_to_boundary` — the tip's distance from the boundary polyline, for the
+  energy interlock (§8.7: tip within 2 mm of the boundary).
+
+Nothing here depends on the order of the points except :func:`first_target` and the fallback
+orientation of :func:`boundary_direction`: a boundary served in reverse order gives the same
+next target for the same tip and direction of motion. A gap in the boundary (a stretch already
+cut, or a missed detection) is stepped over when the far side lies within ``lookahead``;
+otherwise the round ends at the gap and the next round starts again from the first point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TargetChoice:
+    """A selected boundary point: its index in the boundary, position, distance and angle."""
+
+    index: int
+    point: FloatArray
+    distance: float  # metres from the tip
+    angle: float  # radians from the direction of motion
+
+
+def _points(boundary: npt.ArrayLike) -> FloatArray:
+    points = np.asarray(boundary, dtype=np.float64).reshape(-1, 3)
+    return points[np.all(np.isfinite(points), axis=1)]
+
+
+def _unit(vector: npt.ArrayLike) -> FloatArray | None:
+    v = np.asarray(vector, dtype=np.float64)
+    norm = float(np.linalg.norm(v))
+    if not math.isfinite(norm) or norm < 1e-12:
+        return None
+    return np.asarray(v / norm, dtype=np.float64)
+
+
+def angle_between(a: npt.ArrayLike, b: npt.ArrayLike) -> float:
+    """Angle between two vectors, radians in [0, π]; π for a zero vector (never "ahead")."""
+    ua, ub = _unit(a), _unit(b)
+    if ua is None or ub is None:
+        return math.pi
+    return float(np.arccos(np.clip(float(ua @ ub), -1.0, 1.0)))
+
+
+def first_target(boundary: npt.ArrayLike) -> FloatArray | None:
+    """The first boundary point (perception orders them clockwise from the centre)."""
+    points = _points(boundary)
+    return None if points.shape[0] == 0 else np.asarray(points[0], dtype=np.float64)
+
+
+def select_next_target(
+    boundary: npt.ArrayLike,
+    tip: npt.ArrayLike,
+    direction: npt.ArrayLike,
+    *,
+    lookahead: float,
+    min_distance: float,
+    cone: float,
+) -> TargetChoice | None:
+    """The furthest point within ``lookahead`` of ``tip`` and ``cone`` of ``direction``.
+
+    Only points more than ``min_distance`` from the tip count. Returns ``None`` when no point
+    qualifies: the end of the round.
+    """
+    points = _points(boundary)
+    ahead = _unit(direction)
+    if points.shape[0] == 0 or ahead is None:
+        return None
+    offsets = points - np.asarray(tip, dtype=np.float64)
+    distances = np.linalg.norm(offsets, axis=1)
+    safe = np.where(distances > 0, distances, 1.0)
+    cosines = np.clip((offsets @ ahead) / safe, -1.0, 1.0)
+    angles = np.arccos(cosines)
+    ok = (distances > min_distance) & (distances <= lookahead) & (angles <= cone)
+    if not np.any(ok):
+        return None
+    candidates = np.flatnonzero(ok)
+    best = int(candidates[np.argmax(distances[candidates])])
+    return TargetChoice(best, np.asarray(points[best], dtype=np.float64),
+                        float(distances[best]), float(angles[best]))
+
+
+def boundary_direction(
+    boundary: npt.ArrayLike,
+    near: npt.ArrayLike,
+    *,
+    radius: float,
+    reference: npt.ArrayLike | None = None,
+) -> FloatArray | None:
+    """Unit direction of the boundary near ``near`` (PCA of the points within ``radius`` of
+    the nearest boundary point), signed to agree with ``reference``; with no reference, with
+    the boundary's own order. ``None`` with fewer than two points."""
+    points = _points(boundary)
+    if points.shape[0] < 2:
+        return None
+    p = np.asarray(near, dtype=np.float64)
+    nearest = int(np.argmin(np.linalg.norm(points - p, axis=1)))
+    local_mask = np.linalg.norm(points - points[nearest], axis=1) <= radius
+    local = points[local_mask]
+    if local.shape[0] < 2:
+        neighbour = nearest + 1 if nearest + 1 < points.shape[0] else nearest - 1
+        local = points[[min(nearest, neighbour), max(nearest, neighbour)]]
+    centred = local - local.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    axis = _unit(vt[0])
+    if axis is None:
+        return None
+    if reference is not None and _unit(reference) is not None:
+        sign = float(axis @ np.asarray(reference, dtype=np.float64))
+    else:
+        # The boundary's order: from its earlier points toward its later ones.
+        indices = np.flatnonzero(local_mask)
+        span = points[indices[-1]] - points[indices[0]] if indices.size >= 2 else (
+            points[-1] - points[0]
+        )
+        sign = float(axis @ span)
+    return axis if sign >= 0 else -axis
+
+
+def target_problem(
+    tip: npt.ArrayLike,
+    target: npt.ArrayLike,
+    boundary_dir: npt.ArrayLike | None,
+    *,
+    max_distance: float,
+    max_angle: float,
+    min_check_distance: float,
+) -> str | None:
+    """DESIGN §8.5: why ``target`` must not be approached from ``tip``, or ``None``.
+
+    The direction test needs a displacement to measure: targets within
+    ``min_check_distance`` of the tip (being reached, or the round's first point approached
+    beforehand) pass it trivially.
+    """
+    offset = np.asarray(target, dtype=np.float64) - np.asarray(tip, dtype=np.float64)
+    distance = float(np.linalg.norm(offset))
+    if not math.isfinite(distance):
+        return "target or tip is not finite"
+    if distance > max_distance:
+        return (f"next target {distance * 1e3:.1f} mm from the tip > "
+                f"{max_distance * 1e3:.1f} mm")
+    if distance <= min_check_distance:
+        return None
+    if boundary_dir is None:
+        return "boundary direction unknown (fewer than 2 boundary points)"
+    angle = angle_between(offset, boundary_dir)
+    if angle > max_angle:
+        return (f"next target {math.degrees(angle):.0f}° off the boundary direction > "
+                f"±{math.degrees(max_angle):.0f}°")
+    return None
+
+
+def distance_to_boundary(
+    boundary: npt.ArrayLike, point: npt.ArrayLike, *, max_gap: float = math.inf
+) -> float:
+    """Distance from ``point`` to the boundary polyline (``inf`` without a boundary).
+
+    Consecutive points further apart than ``max_gap`` are not joined: a gap in the boundary
+    is not boundary.
+    """
+    points = _points(boundary)
+    p = np.asarray(point, dtype=np.float64)
+    if points.shape[0] == 0 or not np.all(np.isfinite(p)):
+        return math.inf
+    best = float(np.min(np.linalg.norm(points - p, axis=1)))
+    if points.shape[0] >= 2:
+        a, b = points[:-1], points[1:]
+        ab = b - a
+        lengths2 = np.einsum("ij,ij->i", ab, ab)
+        joined = (lengths2 > 0) & (lengths2 <= max_gap**2)
+        if np.any(joined):
+            a, ab, lengths2 = a[joined], ab[joined], lengths2[joined]
+            t = np.clip(np.einsum("ij,ij->i", p - a, ab) / lengths2, 0.0, 1.0)
+            closest = a + ab * t[:, None]
+            best = min(best, float(np.min(np.linalg.norm(closest - p, axis=1))))
+    return best

@@ -1,0 +1,278 @@
+"""The dissection task's conditions: boundary state and the energy interlocks.
+
+Each is a :class:`~executive.conditions.Condition`: a predicate over the runtime, re-checked by
+guards on every tick, returning the values it decided on so a trip in the audit log says why.
+
+* ``boundary_linear(max_deviation)`` — the boundary is nearly straight; a re-tensioning
+  decision (``selector: [boundary_linear, pull_until_linear]``).
+* ``separated(min_points, frames)`` — the gallbladder is off the liver: the Scene has had
+  fewer than ``min_points`` boundary points for ``frames`` consecutive Scenes.
+* ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
+  boundary polyline (of the last ``recent`` seconds of Scenes: cutting removes the boundary
+  under the hook).
+* ``hook_clear_of_forceps(min_distance)`` — DESIGN §8.7: the hook at least 5 mm from the
+  forceps (energy through the hook into the forceps would burn what the forceps hold).
+* ``in_workspace(arm, margin)`` — DESIGN §8.4: the tool is inside the workspace envelope.
+
+Positions of tools are *true* positions: the arm's kinematics plus the bias that vision
+estimated (``Runtime.visual``), or raw kinematics where the run has no correction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from executive.conditions import Condition, ConditionResult
+from executive.runtime import Runtime
+from executive.tree.units import Duration, Length
+from perception.scene import Scene, TrackState
+from skills.boundary_targets import distance_to_boundary
+from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, finite_points, scene_problem
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def true_tip(runtime: Runtime, arm: str) -> FloatArray | None:
+    """The arm's tool point in the camera frame, visually corrected where the run can."""
+    driver = runtime.arms.get(arm)
+    if driver is None:
+        return None
+    correction = runtime.visual.get(arm)
+    pose = driver.measured_cp_camera().value if correction is None else correction.true_tip()
+    return np.asarray(pose.position, dtype=np.float64)
+
+
+def _fresh(runtime: Runtime, max_age: float) -> tuple[Scene | None, str | None]:
+    scene = runtime.scene
+    return scene, scene_problem(scene, runtime.clock.now(), max_age)
+
+
+# ---------------------------------------------------------------------------- boundary_linear
+
+
+class BoundaryLinearParams(_Params):
+    max_deviation: Length = Field(default=0.0005, gt=0)
+    max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class BoundaryLinear(Condition[BoundaryLinearParams]):
+    """The fresh Scene's boundary deviation is below ``max_deviation``."""
+
+    Params = BoundaryLinearParams
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        scene, problem = _fresh(runtime, self.params.max_age)
+        if problem is not None or scene is None:
+            return ConditionResult(False, str(problem))
+        deviation = scene.boundary_deviation
+        if deviation is None or not math.isfinite(deviation):
+            return ConditionResult(False, "no boundary deviation in the Scene")
+        values = {"deviation_mm": deviation * 1e3,
+                  "max_deviation_mm": self.params.max_deviation * 1e3}
+        if deviation >= self.params.max_deviation:
+            return ConditionResult(
+                False, f"deviation {deviation * 1e3:.2f} mm ≥ "
+                f"{self.params.max_deviation * 1e3:.2f} mm", values)
+        return ConditionResult(True, values=values)
+
+
+# ---------------------------------------------------------------------------------- separated
+
+
+class SeparatedParams(_Params):
+    min_points: int = Field(default=5, ge=1)
+    frames: int = Field(default=3, ge=1, le=100)
+    max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class Separated(Condition[SeparatedParams]):
+    """Fewer than ``min_points`` boundary points in ``frames`` consecutive Scenes.
+
+    The count runs over the distinct Scenes (by capture stamp) this condition is shown: under
+    a guard or in a polling node that is every Scene; as a ``repeat``'s ``until`` it is one per
+    pass. A stale Scene is never evidence of separation (perception may simply have stopped).
+    """
+
+    Params = SeparatedParams
+
+    def __init__(self, params: SeparatedParams | None = None) -> None:
+        super().__init__(params)
+        self._count = 0
+        self._last_stamp: float | None = None
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        scene, problem = _fresh(runtime, self.params.max_age)
+        if problem is not None or scene is None:
+            return ConditionResult(False, str(problem), {"frames": self._count})
+        points = int(finite_points(scene.boundary_points).shape[0])
+        if self._last_stamp is None or scene.stamp > self._last_stamp:
+            self._last_stamp = scene.stamp
+            self._count = self._count + 1 if points < self.params.min_points else 0
+        values = {"boundary_points": points, "frames": self._count}
+        if self._count >= self.params.frames:
+            return ConditionResult(True, values=values)
+        return ConditionResult(
+            False, f"{points} boundary points; fewer than {self.params.min_points} in "
+            f"{self._count} of {self.params.frames} consecutive Scenes", values)
+
+
+# -------------------------------------------------------------------------- tip_near_boundary
+
+
+class TipNearBoundaryParams(_Params):
+    arm: str
+    max_distance: Length = Field(default=0.002, gt=0)
+    max_gap: Length = Field(default=0.003, gt=0,
+                            description="boundary points further apart are not joined")
+    recent: Duration = Field(
+        default=0.5, ge=0, le=2.0,
+        description="boundary seen this long before the newest Scene still counts",
+    )
+    max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class TipNearBoundary(Condition[TipNearBoundaryParams]):
+    """The arm's (true) tool point is within ``max_distance`` of the boundary.
+
+    Cutting removes the boundary where the hook is: the attachment under it is released and the
+    Scene's boundary then starts a point further on. So the distance is measured to the
+    boundary of every Scene captured within ``recent`` of the newest one (each Scene's
+    polyline on its own), not only to the newest: tissue that *was* boundary half a second ago
+    is where the hook is meant to be. ``recent: 0`` uses the newest Scene alone. The newest
+    Scene must be fresh.
+    """
+
+    Params = TipNearBoundaryParams
+
+    def __init__(self, params: TipNearBoundaryParams | None = None) -> None:
+        super().__init__(params)
+        self._seen: deque[tuple[float, FloatArray]] = deque()
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        scene, problem = _fresh(runtime, self.params.max_age)
+        if problem is not None or scene is None:
+            return ConditionResult(False, str(problem), {"arm": self.params.arm})
+        tip = true_tip(runtime, self.params.arm)
+        if tip is None:
+            return ConditionResult(False, f"arm {self.params.arm!r} is not configured")
+        if not self._seen or scene.stamp > self._seen[-1][0]:
+            self._seen.append((scene.stamp, finite_points(scene.boundary_points)))
+        while self._seen and self._seen[0][0] < scene.stamp - self.params.recent:
+            self._seen.popleft()
+        distance = min(
+            distance_to_boundary(points, tip, max_gap=self.params.max_gap)
+            for _, points in self._seen
+        )
+        values = {"arm": self.params.arm, "distance_mm": distance * 1e3,
+                  "max_distance_mm": self.params.max_distance * 1e3,
+                  "scenes": len(self._seen)}
+        if not math.isfinite(distance):
+            return ConditionResult(False, "no boundary in the recent Scenes", values)
+        if distance > self.params.max_distance:
+            return ConditionResult(
+                False, f"{self.params.arm} tip {distance * 1e3:.2f} mm from the boundary > "
+                f"{self.params.max_distance * 1e3:.2f} mm", values)
+        return ConditionResult(True, values=values)
+
+
+# ---------------------------------------------------------------------- hook_clear_of_forceps
+
+
+class HookClearOfForcepsParams(_Params):
+    min_distance: Length = Field(default=0.005, gt=0)
+    hook_arm: str = "psm1"
+    forceps_arm: str = "psm2"
+    hook_instrument: str = "pch"
+    forceps_instrument: str = "fbf"
+    use_tracks: bool = Field(default=True, description="also every tracked keypoint pair")
+    max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+def _tracked_points(scene: Scene, instrument: str) -> list[FloatArray]:
+    estimate = scene.instruments.get(instrument)
+    if estimate is None:
+        return []
+    return [
+        np.asarray(track.position, dtype=np.float64)
+        for track in estimate.tracks.values()
+        if track.state in (TrackState.CONFIRMED, TrackState.COASTING)
+        and np.all(np.isfinite(track.position))
+    ]
+
+
+class HookClearOfForceps(Condition[HookClearOfForcepsParams]):
+    """The hook is at least ``min_distance`` from the forceps.
+
+    Measured between the two tools' (true) control points and, from a fresh Scene with
+    ``use_tracks``, between every tracked keypoint of one and of the other: the smallest
+    distance decides, so a jaw tip near the hook's shaft counts too.
+    """
+
+    Params = HookClearOfForcepsParams
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        p = self.params
+        hook = true_tip(runtime, p.hook_arm)
+        forceps = true_tip(runtime, p.forceps_arm)
+        if hook is None or forceps is None:
+            missing = p.hook_arm if hook is None else p.forceps_arm
+            return ConditionResult(False, f"arm {missing!r} is not configured")
+        hooks, jaws = [hook], [forceps]
+        scene, problem = _fresh(runtime, p.max_age)
+        if p.use_tracks and problem is None and scene is not None:
+            hooks += _tracked_points(scene, p.hook_instrument)
+            jaws += _tracked_points(scene, p.forceps_instrument)
+        distance = min(float(np.linalg.norm(a - b)) for a in hooks for b in jaws)
+        values: dict[str, Any] = {"distance_mm": distance * 1e3,
+                                  "min_distance_mm": p.min_distance * 1e3,
+                                  "points": [len(hooks), len(jaws)]}
+        if distance < p.min_distance:
+            return ConditionResult(
+                False, f"hook {distance * 1e3:.2f} mm from the forceps < "
+                f"{p.min_distance * 1e3:.2f} mm", values)
+        return ConditionResult(True, values=values)
+
+
+# ------------------------------------------------------------------------------- in_workspace
+
+
+class InWorkspaceParams(_Params):
+    arm: str
+    margin: Length = Field(default=0.0, ge=0, description="distance kept from the faces")
+
+
+class InWorkspace(Condition[InWorkspaceParams]):
+    """The arm's (true) tool point lies inside its workspace envelope, ``margin`` inside it.
+
+    The driver refuses every *target* outside the envelope (DESIGN §8.4); this guard catches a
+    tool that is already outside it (dragged by tissue, a bad registration) before a skill
+    starts from there.
+    """
+
+    Params = InWorkspaceParams
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        driver = runtime.arms.get(self.params.arm)
+        tip = true_tip(runtime, self.params.arm)
+        if driver is None or tip is None:
+            return ConditionResult(False, f"arm {self.params.arm!r} is not configured")
+        envelope = driver.limits.workspace
+        low = np.asarray(envelope.min_xyz) + self.params.margin
+        high = np.asarray(envelope.max_xyz) - self.params.margin
+        inside = bool(np.all(np.isfinite(tip)) and np.all(tip >= low) and np.all(tip <= high))
+        values = {"arm": self.params.arm, "tip_mm": [round(float(v) * 1e3, 1) for v in tip]}
+        if not inside:
+            return ConditionResult(
+                False, f"{self.params.arm} tip {values['tip_mm']} mm outside the workspace "
+                f"envelope (margin {self.params.margin * 1e3:.1f} mm)", values)
+        return ConditionResult(True, values=values)

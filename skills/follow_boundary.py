@@ -1,0 +1,151 @@
+"""``follow_boundary``: move the hook along the boundary, choosing targets online.
+
+Paper, Section III-D: "Initially, the target point is the first in the boundary sequence,
+ordered clockwise from the center. As the PCH reaches each target, a new one is selected from
+the updated boundary, choosing the point furthest away (up to 1 cm) in the direction of
+motion ... The dissection round ends when no boundary point sufficiently distant (greater than
+1 mm) from the current position can be found." The selection rule lives in pure functions
+(:mod:`skills.boundary_targets`); this skill feeds them the latest Scene every tick.
+
+* The first target is the boundary's first point; the tree brings the hook there first
+  (``approach(target: boundary_start)``), so the safety check below holds from the first tick.
+* On reaching a target (true tip within ``reach_tolerance``), the next one is chosen from the
+  newest Scene's boundary: the furthest point within ``lookahead`` and within ``cone`` of the
+  direction of motion (from the previous target to the reached one; for the first target, the
+  boundary's local direction in its own order). None: SUCCESS, the round is over.
+* Safety (DESIGN §8.5), on every tick before the hook moves: the current target must be within
+  ``max_target_distance`` (10 mm) of the tip and within ``max_direction_angle`` (±60°) of the
+  boundary's local direction (oriented along the direction of travel); otherwise FAILURE with
+  the values. Targets within ``min_distance`` are being reached and skip the direction test.
+* Speed ≤ 5 mm/s while cutting (§8.3): ``speed`` is validated against it and passed to the
+  driver as the command's cap. Orientation: kept as aligned at the start.
+* Positions are true positions (``true_pose`` / ``servo_to``, visually corrected).
+
+FAILURE also on a missing or stale Scene, a boundary of fewer than two points ("boundary
+lost"), and a lost tip track. Energy is not this skill's business: it runs in a ``parallel``
+with ``energize`` under the energy guard.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+import numpy.typing as npt
+from py_trees.common import Status
+from pydantic import BaseModel, ConfigDict, Field
+
+from executive.geometry import Pose
+from executive.skill import Skill
+from executive.tree.units import Angle, Duration, Length, Speed
+from skills.boundary_targets import (
+    boundary_direction,
+    first_target,
+    select_next_target,
+    target_problem,
+)
+from skills.scene_checks import (
+    DEFAULT_MAX_SCENE_AGE,
+    finite_points,
+    instrument_of,
+    scene_problem,
+    track_problem,
+)
+
+FloatArray = npt.NDArray[np.float64]
+
+#: DESIGN §8.3: the hook's speed cap while cutting.
+MAX_CUT_SPEED = 0.005
+
+
+class FollowBoundaryParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    arm: str
+    lookahead: Length = Field(default=0.01, gt=0, le=0.01,
+                              description="furthest next target (≤ the 10 mm target check)")
+    min_distance: Length = Field(default=0.001, gt=0, description="round ends without a "
+                                 "boundary point further than this")
+    cone: Angle = Field(default=math.radians(60.0), gt=0, le=math.radians(90.0),
+                        description="half-angle around the direction of motion")
+    speed: Speed = Field(default=0.003, gt=0, le=MAX_CUT_SPEED)
+    reach_tolerance: Length = Field(default=0.0005, gt=0)
+    max_target_distance: Length = Field(default=0.01, gt=0, le=0.01)
+    max_direction_angle: Angle = Field(default=math.radians(60.0), gt=0,
+                                       le=math.radians(60.0))
+    require_track: bool = True
+    max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class FollowBoundary(Skill[FollowBoundaryParams]):
+    """Visit boundary targets chosen online until no point lies ahead."""
+
+    Params = FollowBoundaryParams
+    motion = True
+    example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm1"}
+
+    def on_start(self) -> None:
+        arm = self.arm(self.params.arm)
+        self._rotation = arm.measured_cp().rotation
+        self._instrument = instrument_of(arm)
+        self._target: FloatArray | None = None
+        self._previous: FloatArray | None = None
+        self._travel: FloatArray | None = None
+        self.targets_reached = 0
+
+    def on_tick(self) -> Status:
+        p = self.params
+        scene = self.scene
+        problem = scene_problem(scene, self.now(), p.max_scene_age)
+        if problem is not None or scene is None:
+            return self.fail(f"cannot follow the boundary: {problem}")
+        if p.require_track:
+            lost = track_problem(scene, self._instrument)
+            if lost is not None:
+                return self.fail(f"lost track: {lost}")
+        boundary = finite_points(scene.boundary_points)
+        if boundary.shape[0] < 2:
+            return self.fail(f"boundary lost ({boundary.shape[0]} points) after "
+                             f"{self.targets_reached} targets")
+        arm = self.arm(self.params.arm)
+        tip = arm.true_pose().position
+        if self._target is None:
+            self._target = first_target(boundary)
+        assert self._target is not None
+        if float(np.linalg.norm(self._target - tip)) <= p.reach_tolerance:
+            self.targets_reached += 1
+            motion = self._motion_direction(boundary, tip)
+            choice = None if motion is None else select_next_target(
+                boundary, tip, motion, lookahead=p.lookahead, min_distance=p.min_distance,
+                cone=p.cone,
+            )
+            if choice is None:
+                return self.succeed(
+                    f"round complete after {self.targets_reached} targets: no boundary point "
+                    f"more than {p.min_distance * 1e3:.1f} mm away within "
+                    f"{p.lookahead * 1e3:.1f} mm and ±{math.degrees(p.cone):.0f}° ahead"
+                )
+            self._previous, self._target = self._target, choice.point
+            self._travel = choice.point - tip
+        along = boundary_direction(boundary, tip, radius=p.lookahead, reference=self._travel)
+        unsafe = target_problem(tip, self._target, along, max_distance=p.max_target_distance,
+                                max_angle=p.max_direction_angle,
+                                min_check_distance=p.min_distance)
+        if unsafe is not None:
+            return self.fail(f"unsafe target: {unsafe} (tip {_mm(tip)} mm, target "
+                             f"{_mm(self._target)} mm)")
+        arm.servo_to(Pose(self._target, self._rotation), max_speed=p.speed)
+        return Status.RUNNING
+
+    def _motion_direction(self, boundary: FloatArray, tip: FloatArray) -> FloatArray | None:
+        if self._previous is not None:
+            step = self._target - self._previous if self._target is not None else None
+            if step is not None and float(np.linalg.norm(step)) > 1e-9:
+                return np.asarray(step, dtype=np.float64)
+        return boundary_direction(boundary, tip, radius=self.params.lookahead)
+
+
+def _mm(point: npt.ArrayLike) -> str:
+    return "(" + ", ".join(f"{v * 1e3:.1f}" for v in np.asarray(point, dtype=np.float64)) + ")"

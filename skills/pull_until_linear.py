@@ -1,0 +1,154 @@
+"""``pull_until_linear``: pull the grasped gallbladder in steps until the boundary is straight.
+
+Paper, Section III-C: after grasping, the FBF pulls along its negative z axis, tangential to
+the surface and away from the boundary, "until the boundary becomes nearly linear, where the
+deviation of the boundary is below 0.5 mm". Here:
+
+* the pull direction is the tool axis ``along`` (default ``-z``) at the start, in the camera
+  frame; the goal after *k* steps is ``start + k·step`` along it (a relative motion, so raw
+  kinematics: the bias cancels);
+* after each step is reached, only Scenes captured *after* it count (a frame from before the
+  step shows the tissue before it); the skill succeeds when the Scene's
+  ``boundary_deviation`` is below ``max_deviation`` for ``settle_frames`` consecutive new
+  Scenes; a new Scene at or above it takes the next step;
+* a deviation above ``outlier`` (3 mm, as in the authors' code) is a perception outlier: no
+  step is taken for it, and it breaks the run of good frames;
+* FAILURE when the next step would exceed ``max_total`` (DESIGN §8.6: the pull is capped),
+  when the grasp is lost or the tissue tears (the same observable: the jaw closes fully with no
+  effort, :func:`skills.jaw.grasp_lost`), when the boundary is missing from
+  ``boundary_lost_frames`` consecutive new Scenes, on a stale Scene, and on a step outside the
+  workspace (``TargetRefused``).
+
+Each failure says how far it pulled and the deviations it saw.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+from py_trees.common import Status
+from pydantic import BaseModel, ConfigDict, Field
+
+from executive.geometry import Pose
+from executive.skill import Skill
+from executive.tree.units import Angle, Duration, Length, Speed
+from skills.frames import ToolAxis, tool_axis
+from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
+from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, SceneCounter, scene_problem
+
+
+class PullUntilLinearParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    arm: str
+    along: ToolAxis = Field(default="-z", description="pull direction, a tool axis")
+    max_deviation: Length = Field(default=0.0005, gt=0, description="'linear' below this")
+    step: Length = Field(default=0.001, gt=0, le=0.003, description="pull per step")
+    max_total: Length = Field(default=0.015, gt=0, le=0.04, description="cap on the pull")
+    settle_frames: int = Field(default=3, ge=1, le=30)
+    outlier: Length = Field(default=0.003, gt=0, description="deviations above: skipped")
+    speed: Speed = Field(default=0.002, gt=0, le=0.01)
+    tolerance: Length = Field(default=0.0003, gt=0, description="a step counts as reached")
+    boundary_lost_frames: int = Field(default=3, ge=1)
+    closed_below: Angle = Field(default=math.radians(5.0),
+                                description="jaw at or below this with no effort: grasp lost")
+    min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
+    max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class PullUntilLinear(Skill[PullUntilLinearParams]):
+    """Step the grasping tool along ``along`` until the boundary deviation settles below."""
+
+    Params = PullUntilLinearParams
+    motion = True
+    example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm2"}
+
+    def on_start(self) -> None:
+        arm = self.arm(self.params.arm)
+        start = arm.measured_cp()
+        self._start = start
+        self._direction = tool_axis(start.rotation, self.params.along)
+        self._pulled = 0.0
+        self._goal = start
+        self._moving = False
+        self._reached_at = self.now()
+        self._scenes = SceneCounter()
+        self._good = 0
+        self._missing = 0
+        self._outliers = 0
+        self._deviations: list[float] = []
+
+    def on_tick(self) -> Status:
+        arm = self.arm(self.params.arm)
+        now = self.now()
+        reading = read_jaw(arm)
+        stale = jaw_age_problem(reading, now, arm.limits.max_kinematic_age)
+        if stale is not None:
+            return self.fail(f"cannot check the grasp: {stale}")
+        if grasp_lost(reading, self.params.closed_below, self.params.min_effort):
+            return self.fail(f"grasp lost (slipped or torn) after {self._summary()}: "
+                             f"{reading.describe()}")
+        scene = self.scene
+        problem = scene_problem(scene, now, self.params.max_scene_age)
+        if problem is not None or scene is None:
+            return self.fail(f"cannot pull: {problem}")
+        if self._moving:
+            if self._goal.distance_to(arm.measured_cp()) > self.params.tolerance:
+                arm.servo_cp(self._goal, max_speed=self.params.speed)
+                return Status.RUNNING
+            self._moving = False
+            self._reached_at = now
+        if not self._scenes.is_new(scene, not_before=self._reached_at):
+            return Status.RUNNING
+        deviation = scene.boundary_deviation
+        if deviation is None or not math.isfinite(deviation) or scene.boundary_points.shape[0] < 2:
+            self._missing += 1
+            self._good = 0
+            if self._missing >= self.params.boundary_lost_frames:
+                return self.fail(f"boundary lost for {self._missing} Scenes after "
+                                 f"{self._summary()}")
+            return Status.RUNNING
+        self._missing = 0
+        if deviation > self.params.outlier:
+            self._outliers += 1
+            self._good = 0
+            return Status.RUNNING  # a perception outlier: no step for it
+        self._deviations.append(deviation)
+        if deviation < self.params.max_deviation:
+            self._good += 1
+            if self._good >= self.params.settle_frames:
+                return self.succeed(
+                    f"boundary linear: deviation {deviation * 1e3:.2f} mm < "
+                    f"{self.params.max_deviation * 1e3:.2f} mm for {self._good} Scenes after "
+                    f"{self._summary()}"
+                )
+            return Status.RUNNING
+        self._good = 0
+        if self._pulled + self.params.step > self.params.max_total + 1e-9:
+            return self.fail(
+                f"max_total {self.params.max_total * 1e3:.1f} mm reached with deviation "
+                f"{deviation * 1e3:.2f} mm ≥ {self.params.max_deviation * 1e3:.2f} mm "
+                f"after {self._summary()}"
+            )
+        self._pulled += self.params.step
+        goal = Pose(self._start.position + self._direction * self._pulled,
+                    self._start.rotation)
+        arm.driver.check_target(goal)
+        self._goal = goal
+        self._moving = True
+        arm.servo_cp(goal, max_speed=self.params.speed)
+        return Status.RUNNING
+
+    def _summary(self) -> str:
+        seen = (f"min {min(self._deviations) * 1e3:.2f} mm, last "
+                f"{self._deviations[-1] * 1e3:.2f} mm" if self._deviations else "none")
+        return (f"pulling {self._pulled * 1e3:.1f} mm along {self.params.along} (deviation "
+                f"{seen}; {self._outliers} outliers skipped)")
+
+    @property
+    def pulled(self) -> float:
+        """How far this activation has pulled, metres (for tests and reports)."""
+        return float(np.round(getattr(self, "_pulled", 0.0), 12))

@@ -1,0 +1,72 @@
+"""What every perception-driven skill checks before it trusts a Scene.
+
+Guards re-check freshness around a branch (DESIGN §3: "freshness is checked by guards, not
+assumed"); a skill checks again for itself, because a skill can be placed under any guard or
+none, and a target computed from a stale Scene is wrong whatever the tree says. The checks here
+return a *reason* rather than raising, so that a skill fails with it (``self.fail(reason)``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from perception.scene import Scene, TrackState
+
+#: DESIGN §8.2: perception freshness.
+DEFAULT_MAX_SCENE_AGE = 0.3
+
+
+def scene_problem(scene: Scene | None, now: float, max_age: float) -> str | None:
+    """Why ``scene`` cannot be used now (none, stale), or ``None`` when it can."""
+    if scene is None:
+        return "no Scene yet"
+    age = scene.age(now)
+    if not math.isfinite(age) or age > max_age:
+        return f"Scene is stale: {age * 1e3:.0f} ms old > {max_age * 1e3:.0f} ms"
+    return None
+
+
+def finite_points(points: np.ndarray) -> np.ndarray:
+    """The rows of ``points`` that are finite (a NaN cloud makes NaN boundary points)."""
+    if points.size == 0:
+        return points
+    return points[np.all(np.isfinite(points), axis=1)]
+
+
+def instrument_of(handle: Any) -> str:
+    """The instrument an arm carries: from its visual correction, else the mounted tool."""
+    correction = handle.correction
+    if correction is not None:
+        return str(correction.instrument)
+    return str(handle.driver.arm.tool)
+
+
+def track_problem(scene: Scene, instrument: str) -> str | None:
+    """Why the Scene's track of ``instrument``'s tip is unusable (lost), or ``None``."""
+    estimate = scene.instruments.get(instrument)
+    if estimate is None:
+        return f"{instrument} is not tracked in the Scene"
+    if estimate.tip is None or estimate.tip_state is TrackState.LOST:
+        return f"{instrument} tip track lost ({estimate.tip_state.value})"
+    if not np.all(np.isfinite(estimate.tip)):
+        return f"{instrument} tip track is not finite"
+    return None
+
+
+class SceneCounter:
+    """Recognises *new* Scenes (by capture stamp): "each new Scene" means each frame once."""
+
+    def __init__(self) -> None:
+        self.last_stamp: float | None = None
+
+    def is_new(self, scene: Scene, *, not_before: float | None = None) -> bool:
+        """True the first time a Scene with this stamp is seen (and captured ≥ not_before)."""
+        if self.last_stamp is not None and scene.stamp <= self.last_stamp:
+            return False
+        if not_before is not None and scene.stamp < not_before:
+            return False
+        self.last_stamp = scene.stamp
+        return True

@@ -1,0 +1,132 @@
+"""``follow_boundary``: online targets along the boundary, with the DESIGN §8.5 checks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from executive.supervisor import RunState
+from executive.testing import Rig, make_scene
+from executive.tree.diagnostics import TreeLoadError
+from perception.scene import Scene
+from tests.skills.kit import (
+    LATENCY,
+    LiveScenes,
+    camera_tip,
+    end_of,
+    one_skill_tree,
+    preempted_tree,
+    rig_with,
+    run,
+    safe_stops,
+    stale,
+)
+
+FOLLOW = {"arm": "psm1", "lookahead": "1 cm", "min_distance": "1 mm", "cone": "60 deg",
+          "speed": "3 mm/s"}
+#: The boundary starts where the hook starts (10, 0, 95) mm and runs 30 mm along +x.
+CENTRE = (0.025, 0.0, 0.095)
+
+
+def boundary_here(t: float, rig: Rig | None) -> Scene:
+    return make_scene(t, shape="curved", centre=CENTRE, n_points=31, latency=LATENCY)
+
+
+def test_follows_the_boundary_to_its_end() -> None:
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW, timeout="30 s"),
+                       LiveScenes(boundary_here)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    end = make_scene(0.0, shape="curved", centre=CENTRE, n_points=31).boundary_points[-1]
+    assert np.linalg.norm(camera_tip(rig, "psm1") - end) < 0.0015
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("round complete after")
+    assert "no boundary point more than 1.0 mm" in detail
+    commands = [e for e in rig.named("motion.command") if e.get("kind") == "servo_cp"]
+    assert all(e["speed"] <= 0.003 + 1e-12 for e in commands)  # the cut speed cap, as sent
+    assert max(e["step"] for e in commands) <= 0.003 * 0.1 + 1e-9
+    assert rig.arms["psm1"].commands[-1].kind == "hold"
+
+
+def test_rereads_the_boundary_from_every_new_scene() -> None:
+    def drifting(t: float, rig: Rig | None) -> Scene:
+        shift = 0.0015 if t > 3.0 else 0.0  # the tissue moves 1.5 mm toward +y mid-round
+        centre = (CENTRE[0], CENTRE[1] + shift, CENTRE[2])
+        return make_scene(t, shape="curved", centre=centre, n_points=31, latency=LATENCY)
+
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW, timeout="30 s"),
+                       LiveScenes(drifting)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert camera_tip(rig, "psm1")[1] == pytest.approx(0.0015, abs=5e-4)
+
+
+def test_refuses_a_first_target_more_than_10_mm_away() -> None:
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW)))  # boundary starts 25 mm off
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("unsafe target: next target 25.")
+    assert "> 10.0 mm" in detail
+    assert not rig.arms["psm1"].servo_goals
+
+
+def test_refuses_a_target_off_the_boundary_direction() -> None:
+    def turning(t: float, rig: Rig | None) -> Scene:
+        scene = boundary_here(t, rig)
+        if t < 2.0 or rig is None:
+            return scene
+        # the boundary suddenly runs along y through the hook: the old target is sideways
+        tip = camera_tip(rig, "psm1")
+        ys = np.linspace(-0.015, 0.015, 31)
+        points = np.column_stack([np.full(31, tip[0]), tip[1] + ys, np.full(31, tip[2])])
+        return dataclasses.replace(scene, boundary_points=points)
+
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW, timeout="30 s"),
+                       LiveScenes(turning)))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert "off the boundary direction > ±60°" in detail
+    assert "tip (" in detail
+
+
+def test_fails_when_the_boundary_is_lost() -> None:
+    scenes = LiveScenes(lambda t, rig: dataclasses.replace(
+        boundary_here(t, rig), boundary_points=np.zeros((0, 3))))
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW), scenes))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"] == "boundary lost (0 points) after 0 targets"
+
+
+def test_fails_when_the_hook_track_is_lost() -> None:
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW),
+                       LiveScenes(boundary_here, tips=False)))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("lost track: pch")
+
+
+def test_fails_on_a_stale_scene() -> None:
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW), LiveScenes(stale(1.0))))
+    assert rig.state is RunState.FAILED
+    assert "stale" in end_of(rig)["detail"]
+
+
+def test_speed_above_the_cut_cap_is_a_load_error() -> None:
+    with pytest.raises(TreeLoadError, match="speed"):
+        rig_with(one_skill_tree("follow_boundary", {**FOLLOW, "speed": "6 mm/s"}))
+
+
+def test_times_out_safely() -> None:
+    rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW, timeout="2 s"),
+                       LiveScenes(boundary_here)))
+    assert rig.state is RunState.FAILED
+    assert rig.named("timeout.expired")
+    assert len(safe_stops(rig)) == 1
+    assert rig.arms["psm1"].commands[-1].kind == "hold"
+
+
+def test_preempted_runs_its_safe_stop() -> None:
+    rig = run(rig_with(preempted_tree("follow_boundary", FOLLOW, after="1 s"),
+                       LiveScenes(boundary_here)))
+    assert end_of(rig)["reason"] == "preempted"
+    assert safe_stops(rig)[0]["arms"] == ["psm1"]
+    assert rig.arms["psm1"].commands[-1].kind == "hold"

@@ -1,0 +1,140 @@
+"""``pull_until_linear``: stepwise pull until the boundary deviation settles below 0.5 mm."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+from executive.supervisor import RunState
+from executive.testing import Rig, make_scene
+from perception.scene import Scene
+from tests.skills.kit import (
+    LATENCY,
+    LiveScenes,
+    camera_tip,
+    end_of,
+    one_skill_tree,
+    preempted_tree,
+    rig_with,
+    run,
+    safe_stops,
+    stale,
+)
+
+START_Z = 0.095
+PULL = {"arm": "psm2", "along": "-z", "max_deviation": "0.5 mm", "step": "1 mm",
+        "max_total": "10 mm", "settle_frames": 3, "outlier": "3 mm", "speed": "5 mm/s"}
+#: make_scene's mean deviation per metre of sagitta (linear in the sagitta).
+PER_SAGITTA = float(make_scene(0.0, shape="curved", sagitta=0.001).boundary_deviation or 0) / 1e-3
+
+
+def tissue(deviation_at: Callable[[float], float]) -> Callable[[float, Rig | None], Scene]:
+    """A boundary whose deviation is a function of how far the forceps has pulled."""
+
+    def build(t: float, rig: Rig | None) -> Scene:
+        pulled = 0.0 if rig is None else START_Z - float(camera_tip(rig, "psm2")[2])
+        sagitta = max(deviation_at(pulled), 0.0) / PER_SAGITTA
+        return make_scene(t, shape="curved", sagitta=sagitta, latency=LATENCY)
+
+    return build
+
+
+def straightening(pulled: float) -> float:
+    return 0.0015 - 0.25 * pulled  # 1.5 mm, 0.25 mm less per mm pulled
+
+
+def holding(tree: str, scenes: LiveScenes, **options: object) -> Rig:
+    rig = rig_with(tree, scenes, **options)  # type: ignore[arg-type]
+    rig.arms["psm2"].jaw.holding_tissue = True  # closed on tissue: effort shows
+    return rig
+
+
+def test_pulls_in_steps_until_linear_for_settle_frames() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", PULL), LiveScenes(tissue(straightening))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    tip = camera_tip(rig, "psm2")
+    pulled = START_Z - tip[2]
+    assert 0.004 - 1e-4 <= pulled <= 0.005 + 1e-4  # < 0.5 mm needs > 4 mm of pull
+    assert np.allclose(tip[:2], [-0.01, 0.0], atol=1e-9)  # along -z only
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("boundary linear: deviation")
+    assert "for 3 Scenes" in detail
+
+
+def test_fails_at_max_total_with_the_deviations_seen() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", {**PULL, "max_total": "3 mm"}),
+                      LiveScenes(tissue(lambda pulled: 0.0015))))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("max_total 3.0 mm reached with deviation 1.50 mm")
+    assert "pulling 3.0 mm along -z" in detail
+    assert START_Z - camera_tip(rig, "psm2")[2] <= 0.003 + 1e-6
+
+
+def test_an_outlier_deviation_takes_no_step() -> None:
+    # Every Scene reads 4 mm (> 3 mm outlier): no step is ever taken; the timeout ends it.
+    rig = run(holding(one_skill_tree("pull_until_linear", PULL, timeout="2 s"),
+                      LiveScenes(tissue(lambda pulled: 0.004))))
+    assert rig.state is RunState.FAILED
+    assert rig.named("timeout.expired")
+    assert not rig.arms["psm2"].servo_goals
+
+
+def test_outliers_among_good_frames_are_skipped_and_reset_the_run() -> None:
+    def flicker(t: float, rig: Rig | None) -> Scene:
+        frame = round(t * 10)
+        dev = 0.004 if frame % 3 == 0 else 0.0002  # every third Scene an outlier
+        return make_scene(t, shape="curved", sagitta=dev / PER_SAGITTA, latency=LATENCY)
+
+    rig = holding(one_skill_tree("pull_until_linear", PULL), LiveScenes(flicker)).start()
+    rig.tick(60)
+    # two good frames between outliers never make three in a row; no step is taken either
+    assert rig.state is RunState.RUNNING
+    assert not rig.arms["psm2"].servo_goals
+    two = run(holding(one_skill_tree("pull_until_linear", {**PULL, "settle_frames": 2}),
+                      LiveScenes(flicker)))
+    assert two.state is RunState.SUCCEEDED
+
+
+def test_fails_when_the_grasp_is_lost_mid_pull() -> None:
+    rig = holding(one_skill_tree("pull_until_linear", PULL), LiveScenes(tissue(straightening)))
+    rig.start()
+    rig.tick(8)
+    rig.arms["psm2"].jaw.holding_tissue = False  # slipped or tore: closed, no effort
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=20)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("grasp lost (slipped or torn) after pulling")
+
+
+def test_fails_when_the_boundary_is_lost() -> None:
+    scenes = LiveScenes(lambda t, rig: dataclasses.replace(
+        make_scene(t, latency=LATENCY), boundary_points=np.zeros((0, 3)),
+        boundary_deviation=None))
+    rig = run(holding(one_skill_tree("pull_until_linear", PULL), scenes))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("boundary lost for 3 Scenes")
+
+
+def test_fails_on_a_stale_scene() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", PULL), LiveScenes(stale(1.0))))
+    assert rig.state is RunState.FAILED
+    assert "stale" in end_of(rig)["detail"]
+
+
+def test_times_out_safely() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", {**PULL, "speed": "0.5 mm/s"},
+                                     timeout="1.5 s"), LiveScenes(tissue(straightening))))
+    assert rig.state is RunState.FAILED
+    assert rig.named("timeout.expired")
+    assert len(safe_stops(rig)) == 1
+    assert rig.arms["psm2"].commands[-1].kind == "hold"
+
+
+def test_preempted_runs_its_safe_stop() -> None:
+    rig = run(holding(preempted_tree("pull_until_linear", PULL, after="0.5 s"),
+                      LiveScenes(tissue(straightening))))
+    assert end_of(rig)["reason"] == "preempted"
+    assert safe_stops(rig)[0]["arms"] == ["psm2"]
+    assert rig.arms["psm2"].commands[-1].kind == "hold"

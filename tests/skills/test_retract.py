@@ -1,0 +1,68 @@
+"""``retract``: a relative motion along a tool axis, in kinematics alone."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from executive.geometry import Pose
+from executive.motion import MotionLimits, WorkspaceEnvelope
+from executive.supervisor import RunState
+from tests.skills.kit import (
+    LiveScenes,
+    end_of,
+    last_command_is_hold,
+    one_skill_tree,
+    preempted_tree,
+    rig_with,
+    run,
+    safe_stops,
+    stale,
+)
+
+RETRACT = {"arm": "psm1", "distance": "5 mm", "along": "-z", "speed": "10 mm/s"}
+
+
+def test_retract_moves_the_distance_along_the_tool_axis() -> None:
+    rig = run(rig_with(one_skill_tree("retract", RETRACT)))
+    assert rig.state is RunState.SUCCEEDED
+    tip = rig.drivers["psm1"].measured_cp_camera().value.position
+    assert np.allclose(tip, [0.01, 0.0, 0.090], atol=5e-4)  # -z of an upright tool: up
+    assert end_of(rig)["detail"] == "retracted 5.0 mm along -z"
+    assert last_command_is_hold(rig, "psm1")
+
+
+def test_retract_needs_no_perception_and_ignores_the_bias() -> None:
+    # A recovery must work when perception does not: stale Scenes, a biased arm.
+    rig = rig_with(one_skill_tree("retract", RETRACT), LiveScenes(stale(5.0)),
+                   bias={"psm1": Pose.from_translation([0.003, 0.0, 0.0])})
+    start = rig.drivers["psm1"].measured_cp_camera().value.position
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED
+    moved = rig.drivers["psm1"].measured_cp_camera().value.position - start
+    assert np.allclose(moved, [0.0, 0.0, -0.005], atol=5e-4)
+
+
+def test_retract_fails_at_once_when_the_goal_leaves_the_workspace() -> None:
+    small = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.03, -0.03, 0.04),
+                                                     max_xyz=(0.03, 0.03, 0.16)))
+    params = {**RETRACT, "distance": "30 mm", "along": "+x"}
+    rig = run(rig_with(one_skill_tree("retract", params), motion_limits=small))
+    assert rig.state is RunState.FAILED
+    assert "outside the workspace" in end_of(rig)["detail"]
+    assert not rig.arms["psm1"].servo_goals
+
+
+def test_retract_times_out_safely() -> None:
+    params = {**RETRACT, "speed": "1 mm/s"}
+    rig = run(rig_with(one_skill_tree("retract", params, timeout="1 s")))
+    assert rig.state is RunState.FAILED
+    assert rig.named("timeout.expired")
+    assert len(safe_stops(rig)) == 1
+    assert last_command_is_hold(rig, "psm1")
+
+
+def test_retract_preempted_runs_its_safe_stop() -> None:
+    rig = run(rig_with(preempted_tree("retract", {**RETRACT, "speed": "1 mm/s"})))
+    assert end_of(rig)["reason"] == "preempted"
+    assert safe_stops(rig)[0]["arms"] == ["psm1"]
+    assert last_command_is_hold(rig, "psm1")

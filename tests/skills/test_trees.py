@@ -1,0 +1,109 @@
+"""The task trees of trees/ run end to end on the fake rig against a scripted tissue model.
+
+The model is deliberately crude — it tests the trees' logic, not tissue physics (the twin in
+``sim`` is for that): the boundary's bow shrinks as the forceps pulls along -y (the grasp
+mapping's -z in this scene), and a boundary point is cut once the energised hook has dwelt
+within 1.5 mm of it for 0.2 s (the twin's cut model); a boundary with fewer than 5 points left
+is no boundary at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from executive import registry
+from executive.supervisor import RunState
+from executive.testing import Rig, make_scene
+from executive.tree.loader import load_tree
+from perception.scene import Scene
+from tests.skills.kit import LATENCY, LiveScenes, camera_tip
+
+TREES = Path(__file__).resolve().parents[2] / "trees"
+PER_SAGITTA = float(make_scene(0.0, shape="curved", sagitta=0.001).boundary_deviation or 0) / 1e-3
+
+
+class Tissue:
+    """Boundary bow from the forceps' pull; cut where the energised hook dwells."""
+
+    def __init__(self) -> None:
+        self.cut: set[int] = set()
+        self.dwell = np.zeros(20)
+        self.last_t = 0.0
+        self.grasp_y = float(make_scene(0.0, shape="curved").grasp_point[1])  # type: ignore[index]
+
+    def __call__(self, t: float, rig: Rig | None) -> Scene:
+        pulled = 0.0
+        if rig is not None and rig.arms["psm2"].jaw.holding_tissue:
+            pulled = max(0.0, self.grasp_y - float(camera_tip(rig, "psm2")[1]))
+        deviation = max(0.0015 - 0.25 * pulled, 0.0002)
+        scene = make_scene(t, shape="curved", sagitta=deviation / PER_SAGITTA, latency=LATENCY)
+        points = scene.boundary_points
+        dt, self.last_t = max(0.0, t - self.last_t), t
+        near = np.zeros(points.shape[0], dtype=bool)
+        if rig is not None and rig.energy_unit.is_on:
+            near = np.linalg.norm(points - camera_tip(rig, "psm1"), axis=1) < 0.0015
+        self.dwell = np.where(near, self.dwell + dt, 0.0)
+        self.cut.update(int(i) for i in np.flatnonzero(self.dwell >= 0.2))
+        keep = [i for i in range(points.shape[0]) if i not in self.cut]
+        if len(keep) < 5:
+            keep = []
+        return dataclasses.replace(scene, boundary_points=points[keep])
+
+
+def rig_for(name: str) -> tuple[Rig, Tissue]:
+    tissue = Tissue()
+    live = LiveScenes(tissue)
+    loaded = load_tree(TREES / name, skills=registry.skills, conditions=registry.conditions)
+    assert not loaded.warnings, loaded.warnings
+    rig = Rig.from_loaded(loaded, scenes=live)
+    live.rig = rig
+    rig.arms["psm2"].jaw.holding_tissue = True  # the grasp point holds when the jaws close
+    return rig, tissue
+
+
+def test_grasp_and_pull_tree_grasps_and_straightens_the_boundary() -> None:
+    rig, _ = rig_for("grasp_and_pull.yaml")
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=600)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    pulled = [e for e in rig.named("node.end") if e["node"].endswith("pull_straight")]
+    assert pulled[-1]["detail"].startswith("boundary linear")
+    assert rig.runtime.scene is not None
+    assert (rig.runtime.scene.boundary_deviation or 1.0) < 0.0005
+
+
+def test_grasp_and_pull_retries_a_missed_grasp_through_its_recovery() -> None:
+    rig, _ = rig_for("grasp_and_pull.yaml")
+    rig.arms["psm2"].jaw.holding_tissue = False
+    rig.start()
+    rig.tick_until(lambda r: any(e["node"].endswith("fresh_view")
+                                 for e in r.named("node.end")), max_ticks=600)
+    rig.arms["psm2"].jaw.holding_tissue = True  # the second bite holds
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=600)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert [e["attempt"] for e in rig.named("retry.failed_attempt")] == [1]
+    recovery = [e["node"].rsplit("/", 1)[-1] for e in rig.named("node.end")
+                if "recover_grasp" in e["node"]]
+    assert recovery == ["open_jaws", "lift_forceps", "fresh_view"]
+
+
+def test_cholecystectomy_dissection_runs_to_separation_and_retracts() -> None:
+    rig, tissue = rig_for("cholecystectomy_dissection.yaml")
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=2000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert len(tissue.cut) >= 16  # most of the 20 boundary points were cut with energy
+    assert rig.energy_unit.on_intervals()
+    assert not rig.energy_unit.is_on
+    ends = {e["node"].rsplit("/", 1)[-1]: e for e in rig.named("node.end")}
+    assert ends["checkpoint_before_energy"]["reason"] == "succeeded"
+    first_energy = rig.energy_unit.on_intervals()[0][0]
+    confirm_t = next(e["t"] for e in rig.named("node.end")
+                     if e["node"].endswith("checkpoint_before_energy"))
+    assert confirm_t <= first_energy
+    assert ends["retract_hook"]["reason"] == "succeeded"
+    assert ends["lift_gallbladder"]["reason"] == "succeeded"
+    assert rig.named("round.start")

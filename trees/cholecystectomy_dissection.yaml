@@ -1,0 +1,108 @@
+# Autonomous dissection in robotic cholecystectomy (Oh et al., IROS 2025): the FBF (PSM2,
+# left) grasps the gallbladder and pulls the boundary straight; the PCH (PSM1, right) is
+# aligned orthogonal to the surface and, after the surgeon's checkpoint, dissects round after
+# round until the gallbladder is separated from the liver; then both arms retract.
+#   surgex run trees/cholecystectomy_dissection.yaml --backend sim --autonomy supervised
+name: cholecystectomy_dissection
+version: 1
+description: Grasp and pull with the FBF, then dissect with the PCH until separated; retract.
+
+include:
+  grasp_and_pull: grasp_and_pull.yaml
+  dissect_round: dissect_round.yaml
+
+root:
+  sequence:
+    name: cholecystectomy_dissection
+    children:
+      - guard:
+          name: ready_to_start
+          conditions:
+            - condition: arm_ready
+              params: {arm: psm1}
+            - condition: arm_ready
+              params: {arm: psm2}
+            - condition: scene_fresh
+              params: {max_age: 300 ms, min_boundary_points: 5}
+            - condition: in_workspace
+              params: {arm: psm1}
+            - condition: in_workspace
+              params: {arm: psm2}
+          child:
+            sequence:
+              name: prepare
+              children:
+                - subtree: grasp_and_pull
+                - timeout:
+                    duration: 20 s
+                    child:
+                      skill: align
+                      name: align_hook
+                      params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg}
+                - skill: confirm
+                  name: checkpoint_before_energy
+                  params: {message: "Gallbladder grasped and tensioned, hook aligned. Start dissecting with energy?"}
+
+      - guard:
+          name: arms_in_order
+          conditions:
+            - condition: arm_ready
+              params: {arm: psm1}
+            - condition: arm_ready
+              params: {arm: psm2}
+            - condition: in_workspace
+              params: {arm: psm1}
+            - condition: in_workspace
+              params: {arm: psm2}
+          child:
+            repeat:
+              name: dissection_rounds
+              until:
+                condition: separated
+                params: {min_points: 5, frames: 3}
+              max_repetitions: 30
+              child:
+                selector:
+                  name: round_or_observe
+                  memory: true           # a failed round is not restarted by the selector
+                  children:
+                    - sequence:
+                        name: round_while_attached
+                        children:
+                          - condition: scene_fresh
+                            name: boundary_visible
+                            params: {max_age: 300 ms, min_boundary_points: 5}
+                          - subtree: dissect_round
+                    # The boundary vanished (the last attachments were cut, possibly in the
+                    # middle of a round): look at the next Scene; if the boundary is still gone
+                    # this pass ends, and `until` counts the Scenes without one. A boundary
+                    # that is still there means the round failed for real: so does the tree.
+                    - sequence:
+                        name: observe_separation
+                        children:
+                          - timeout:
+                              duration: 1 s
+                              child:
+                                skill: wait_for_scene
+                                name: next_scene
+                                params: {max_age: 300 ms, min_points: 0, new: true}
+                          - condition: separated
+                            name: boundary_gone
+                            params: {min_points: 5, frames: 1}
+
+      - parallel:
+          name: retract_both_arms
+          policy: all
+          children:
+            - timeout:
+                duration: 10 s
+                child:
+                  skill: retract
+                  name: retract_hook
+                  params: {arm: psm1, distance: 10 mm, along: "-z", speed: 10 mm/s}
+            - timeout:
+                duration: 10 s
+                child:
+                  skill: retract
+                  name: lift_gallbladder
+                  params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}

@@ -1,0 +1,95 @@
+# One dissection round with the PCH (PSM1), the FBF (PSM2) holding the gallbladder
+# (Oh et al., IROS 2025, Section III-D): re-tension if the boundary has bowed again since the
+# last pull, bring the hook to the boundary's first point (clockwise from the centre), then
+# follow the boundary with targets chosen online while monopolar energy is requested, inside
+# the energy interlocks (hook within 2 mm of the boundary, 5 mm clear of the forceps, fresh
+# data, arm ready). An interrupted round backs the hook off, waits for a new Scene and tries
+# once more. The round ends when no boundary point lies more than 1 mm ahead.
+name: dissect_round
+version: 1
+description: Re-tension if needed, hook to the boundary start, follow the boundary with energy.
+
+blackboard:
+  cut_speed: 3 mm/s          # DESIGN §8.3: at most 5 mm/s while cutting
+  reposition_speed: 5 mm/s
+
+root:
+  retry:
+    name: round_attempts
+    attempts: 2
+    recovery:
+      sequence:
+        name: recover_round
+        children:
+          - timeout:
+              duration: 10 s
+              child:
+                skill: retract
+                name: back_off_hook
+                params: {arm: psm1, distance: 3 mm, along: "-z", speed: 5 mm/s}
+          - timeout:
+              duration: 3 s
+              child:
+                skill: wait_for_scene
+                name: fresh_boundary
+                params: {max_age: 300 ms, min_points: 5, new: true}
+    child:
+      sequence:
+        name: round
+        children:
+          - selector:
+              name: tension
+              memory: true            # once re-tensioning starts it pulls to 0.5 mm
+              children:
+                - condition: boundary_linear
+                  name: still_linear
+                  params: {max_deviation: 1 mm}
+                - timeout:
+                    duration: 60 s
+                    child:
+                      skill: pull_until_linear
+                      name: retension
+                      params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm}
+
+          - timeout:
+              duration: 20 s
+              child:
+                skill: approach
+                name: hook_to_boundary_start
+                params:
+                  arm: psm1
+                  target: boundary_start
+                  along: "+z"               # down the shaft: the PCH is orthogonal to the surface
+                  offset: 0 mm
+                  speed: $reposition_speed
+                  tolerance: 0.5 mm
+
+          - guard:
+              name: energy_interlocks
+              energy: true
+              conditions:
+                - condition: arm_ready
+                  params: {arm: psm1}
+                - condition: scene_fresh
+                  params: {max_age: 300 ms, min_boundary_points: 5}
+                - condition: tip_near_boundary
+                  params: {arm: psm1, max_distance: 2 mm}
+                - condition: hook_clear_of_forceps
+                  params: {hook_arm: psm1, forceps_arm: psm2, min_distance: 5 mm}
+              child:
+                parallel:
+                  name: cut_along_boundary
+                  policy: one               # the boundary's end ends the cut
+                  children:
+                    - timeout:
+                        duration: 60 s
+                        child:
+                          skill: follow_boundary
+                          params:
+                            arm: psm1
+                            lookahead: 1 cm
+                            min_distance: 1 mm
+                            cone: 60 deg
+                            speed: $cut_speed
+                    - skill: energize
+                      params: {mode: cut, max_on: 1 s}
