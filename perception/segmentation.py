@@ -11,31 +11,46 @@ purpose, reproducibly: boundary jitter (random erosion or dilation per class), d
 class confusion (a disc of one class relabelled as another, e.g. liver taken for liver bed).
 Its random numbers are drawn from ``(seed, frame.sequence)``, so the same frame always gets the
 same noise whatever order frames are segmented in.
+
+:class:`BuiltinSegmentation` is the project's own network (:mod:`perception.models.unet`,
+trained on twin renders by ``surgex train seg``, weights shipped in ``perception/weights``).
+It imports torch only when it first runs (or on :meth:`BuiltinSegmentation.load`), so importing
+perception, or loading a tree that names it, never imports torch.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from types import MappingProxyType
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from perception.scene import LABELS, BoolArray, StereoFrame, TissueClass
+from perception.scene import LABELS, BoolArray, StereoFrame, TissueClass, UInt8Array
 
 __all__ = [
+    "BUILTIN_WEIGHTS",
     "TISSUE_CLASSES",
+    "BuiltinModelInfo",
+    "BuiltinPrediction",
+    "BuiltinSegmentation",
     "OracleNoise",
     "OracleSegmentation",
     "SegmentationBackend",
     "SegmentationResult",
+    "upsampled_argmax",
 ]
 
 #: The classes every backend reports, in this order.
 TISSUE_CLASSES: tuple[str, ...] = tuple(c.value for c in TissueClass)
+
+#: The shipped weights of :class:`BuiltinSegmentation` (metadata beside them, ``.json``).
+BUILTIN_WEIGHTS: Path = Path(__file__).resolve().parent / "weights" / "seg_unet.pt"
 
 # Confusions a real model makes (the paper: liver vs liver bed is the hard pair).
 _CONFUSABLE: Mapping[str, str] = MappingProxyType(
@@ -179,3 +194,269 @@ def _iou(a: BoolArray, b: BoolArray) -> float:
     if union == 0:
         return 1.0
     return float(np.count_nonzero(a & b) / union)
+
+
+# --------------------------------------------------------------------------------------------
+# Builtin network
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BuiltinModelInfo:
+    """The metadata shipped beside the weights (``seg_unet.json``), as far as inference needs it.
+
+    Attributes:
+        classes: output-channel names; must include every :data:`TISSUE_CLASSES` name.
+        input_size: (width, height) the network sees; images are resized to it.
+        mean, std: per-channel normalisation of RGB in [0, 1].
+        base_channels: width of the :class:`~perception.models.unet.CompactUNet`.
+        raw: the whole JSON document (training seeds, timings, validation IoU, versions).
+    """
+
+    classes: tuple[str, ...]
+    input_size: tuple[int, int]
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+    base_channels: int
+    raw: Mapping[str, Any]
+
+    @classmethod
+    def read(cls, path: str | Path) -> BuiltinModelInfo:
+        """Parse and check a metadata file; :class:`ValueError` names what is wrong."""
+        path = Path(path)
+        raw = json.loads(path.read_text())
+        try:
+            classes = tuple(str(c) for c in raw["classes"])
+            width, height = (int(v) for v in raw["input_size"])
+            mean = tuple(float(v) for v in raw["normalisation"]["mean"])
+            std = tuple(float(v) for v in raw["normalisation"]["std"])
+            base = int(raw["base_channels"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: malformed segmentation metadata ({exc!r})") from exc
+        missing = [c for c in TISSUE_CLASSES if c not in classes]
+        if missing:
+            raise ValueError(f"{path}: the network has no output for {missing}")
+        if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
+            raise ValueError(f"{path}: normalisation needs 3 means and 3 positive stds")
+        if width % 8 or height % 8 or width <= 0 or height <= 0:
+            raise ValueError(f"{path}: input_size {width}x{height} must be multiples of 8")
+        return cls(
+            classes=classes,
+            input_size=(width, height),
+            mean=(mean[0], mean[1], mean[2]),
+            std=(std[0], std[1], std[2]),
+            base_channels=base,
+            raw=MappingProxyType(raw),
+        )
+
+
+class BuiltinSegmentation:
+    """The project's compact U-Net (DESIGN §9, docs/perception.md "Builtin segmentation").
+
+    The left image is resized (area averaging) to the network's working resolution (320×256
+    for the shipped weights), the logits are upsampled bilinearly to the image size and the
+    masks are their per-pixel argmax. Confidence per class is the mean max-softmax over the
+    class's mask (at the working resolution); for a class the network does not see at all it
+    is ``1 − max p(class)`` over the image, i.e. how sure the network is that it is absent.
+
+    Nothing happens at construction (no I/O, no torch): :meth:`load` reads the weights and is
+    called by the first :meth:`segment`. A missing or malformed weights file is a set-up error
+    and raises (``FileNotFoundError``/``ValueError``); a bad *frame* never raises.
+
+    Args:
+        weights: state_dict file; the metadata is the same path with ``.json``. Default: the
+            shipped :data:`BUILTIN_WEIGHTS`.
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``…; ``None`` picks CUDA when available.
+        threads: if given, ``torch.set_num_threads(threads)`` at load — process-wide, as
+            torch's intra-op pool is.
+        input_size: (width, height) to run the network at instead of the metadata's (multiples
+            of 8). For cost comparisons: the network was trained at the metadata's size, and
+            its masks at another scale are less accurate.
+    """
+
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        device: str | None = None,
+        threads: int | None = None,
+        input_size: tuple[int, int] | None = None,
+    ) -> None:
+        if input_size is not None and (input_size[0] % 8 or input_size[1] % 8):
+            raise ValueError(f"input_size {input_size} must be multiples of 8")
+        self.input_size = input_size
+        self.weights = Path(weights) if weights is not None else BUILTIN_WEIGHTS
+        self.requested_device = device
+        self.threads = threads
+        self._info: BuiltinModelInfo | None = None
+        self._model: Any = None
+        self._device: Any = None
+        self._tissue_index: dict[str, int] = {}
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, Any]) -> BuiltinSegmentation:
+        """The perception config's entry: ``options`` may name weights, device, threads."""
+        unknown = sorted(set(options) - {"weights", "device", "threads"})
+        if unknown:
+            raise ValueError(f"unknown builtin segmentation option(s): {', '.join(unknown)}")
+        return cls(options.get("weights"), options.get("device"), options.get("threads"))
+
+    @property
+    def info(self) -> BuiltinModelInfo:
+        """The weights' metadata (loads the model if needed)."""
+        self.load()
+        assert self._info is not None
+        return self._info
+
+    @property
+    def device(self) -> str:
+        """Where the network runs (loads the model if needed)."""
+        self.load()
+        return str(self._device)
+
+    def load(self) -> None:
+        """Import torch, read the metadata and the weights, fold batch norm; once."""
+        if self._model is not None:
+            return
+        import torch
+
+        from perception.models.unet import CompactUNet, fuse_batchnorm
+
+        meta_path = self.weights.with_suffix(".json")
+        if not self.weights.is_file():
+            raise FileNotFoundError(f"segmentation weights not found: {self.weights}")
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"segmentation metadata not found: {meta_path}")
+        info = BuiltinModelInfo.read(meta_path)
+        if self.input_size is not None:
+            info = replace(info, input_size=self.input_size)
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+        if self.requested_device is None:
+            device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        else:
+            device = torch.device(self.requested_device)
+        model = CompactUNet(len(info.classes), info.base_channels)
+        state = torch.load(self.weights, map_location="cpu", weights_only=True)
+        try:
+            model.load_state_dict(state)
+        except RuntimeError as exc:
+            raise ValueError(f"{self.weights}: weights do not fit the metadata ({exc})") from exc
+        fused = fuse_batchnorm(model).to(device)
+        # channels-last is ≈ 20 % faster on one CPU core; Module.to's typed overloads omit the
+        # memory_format keyword that it accepts.
+        fused.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self._mean = torch.tensor(info.mean, device=device).view(1, 3, 1, 1)
+        self._std = torch.tensor(info.std, device=device).view(1, 3, 1, 1)
+        self._tissue_index = {name: info.classes.index(name) for name in TISSUE_CLASSES}
+        self._info, self._device, self._model = info, device, fused
+
+    def segment(self, frame: StereoFrame) -> SegmentationResult:
+        image = np.asarray(frame.left)
+        if image.ndim != 3 or image.shape[2] != 3:
+            return SegmentationResult.failed(
+                frame, f"left image has shape {image.shape}, expected H×W×3"
+            )
+        if image.dtype != np.uint8:
+            return SegmentationResult.failed(frame, f"left image is {image.dtype}, not uint8")
+        if min(image.shape[:2]) < 8:
+            return SegmentationResult.failed(frame, f"left image {image.shape[:2]} is too small")
+        prediction = self.predict(image)
+        classes = len(prediction.peak)
+        winner = prediction.winner.ravel()
+        counts = np.bincount(winner, minlength=classes)
+        sums = np.bincount(winner, weights=prediction.max_probability.ravel(), minlength=classes)
+        masks: dict[str, BoolArray] = {}
+        confidence: dict[str, float] = {}
+        for name, index in self._tissue_index.items():
+            masks[name] = prediction.labels == index
+            if counts[index]:
+                confidence[name] = float(sums[index] / counts[index])
+            else:
+                confidence[name] = float(1.0 - prediction.peak[index])
+        return SegmentationResult(masks, confidence, frame.stamp, frame.sequence)
+
+    def predict(self, image: UInt8Array) -> BuiltinPrediction:
+        """Run the network on an H×W×3 uint8 RGB image (no input checks; see :meth:`segment`)."""
+        import torch
+        from torch.nn import functional
+
+        self.load()
+        info = self._info
+        assert info is not None
+        height, width = image.shape[:2]
+        if (width, height) != info.input_size:
+            small = cv2.resize(image, info.input_size, interpolation=cv2.INTER_AREA)
+        else:
+            small = np.array(image)  # writable: torch does not take read-only arrays
+        with torch.inference_mode():
+            x = torch.from_numpy(small).to(self._device).permute(2, 0, 1)[None].float()
+            x = ((x / 255.0 - self._mean) / self._std).contiguous(
+                memory_format=torch.channels_last
+            )
+            logits = self._model(x)
+            probabilities = functional.softmax(logits[0], dim=0)
+            max_probability, winner = probabilities.max(dim=0)
+            peak = probabilities.flatten(1).max(dim=1).values
+            winner_np = winner.to(torch.uint8).cpu().numpy()
+            if (width, height) == info.input_size:
+                labels = winner_np
+            elif self._device.type == "cpu":
+                hwc = logits[0].permute(1, 2, 0).contiguous().numpy()
+                labels = upsampled_argmax(hwc, winner_np, (width, height))
+            else:
+                logits = functional.interpolate(
+                    logits, size=(height, width), mode="bilinear", align_corners=False
+                )
+                labels = logits[0].argmax(dim=0).to(torch.uint8).cpu().numpy()
+            return BuiltinPrediction(
+                labels=labels,
+                winner=winner_np,
+                max_probability=max_probability.float().cpu().numpy(),
+                peak=tuple(float(v) for v in peak.cpu()),
+            )
+
+
+@dataclass(frozen=True)
+class BuiltinPrediction:
+    """What the network says about one image.
+
+    Attributes:
+        labels: H×W uint8 class indices at the image's size (argmax of the bilinearly
+            upsampled logits).
+        winner: h×w uint8 class indices at the working size.
+        max_probability: h×w float32 max-softmax at the working size.
+        peak: per class, the largest softmax anywhere in the image.
+    """
+
+    labels: UInt8Array
+    winner: UInt8Array
+    max_probability: np.ndarray
+    peak: tuple[float, ...]
+
+
+def upsampled_argmax(
+    logits: np.ndarray, winner: UInt8Array, size: tuple[int, int]
+) -> UInt8Array:
+    """Argmax of bilinearly upsampled h×w×C ``logits`` at ``size`` (width, height), cheaply.
+
+    Bilinear interpolation is a convex combination of the (up to) four nearest working pixels,
+    and a class that wins at all of them wins their combination too. So away from the places
+    where ``winner`` (the working-size argmax) changes within a 3×3 neighbourhood, the answer
+    is ``winner`` upsampled by nearest neighbour, and only the band along class edges needs
+    the interpolated logits. Exactly equal to the full argmax (ties aside), 2–3× cheaper on
+    one core than taking the argmax of every upsampled pixel.
+    """
+    width, height = size
+    kernel = np.ones((3, 3), dtype=np.uint8)
+    edge = cv2.dilate(winner, kernel) != cv2.erode(winner, kernel)
+    labels: UInt8Array = np.asarray(cv2.resize(winner, size, interpolation=cv2.INTER_NEAREST))
+    edge_full = np.asarray(cv2.resize(edge.view(np.uint8), size, interpolation=cv2.INTER_NEAREST))
+    if not edge_full.any():
+        return np.asarray(labels, dtype=np.uint8)
+    # OpenCV's bilinear resize uses the same half-pixel convention as torch's
+    # ``align_corners=False``.
+    upsampled = cv2.resize(logits, size, interpolation=cv2.INTER_LINEAR)
+    upsampled = upsampled.reshape(height, width, -1)
+    band = edge_full.astype(bool)
+    labels[band] = upsampled[band].argmax(axis=1)
+    return labels

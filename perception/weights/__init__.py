@@ -1,0 +1,1 @@
+"""Shipped network weights (package data): seg_unet.pt + seg_unet.json, from surgex train seg."""

@@ -1,0 +1,280 @@
+"""``surgex train seg``: train the builtin segmentation network on renders of the twin.
+
+This lives in ``sim`` because it renders from the twin; the network, its training loop and its
+inference stay in ``perception`` (:mod:`perception.train_seg`, which is handed
+:func:`render_twin_scene` and never imports ``sim``).
+
+Augmentation happens in the twin itself, through its public API only:
+
+* the seed draws the anatomy, the colours and texture, the light and the endoscope pose;
+* no attachment starts released (``anatomy.precut_attachments = 0``); then a seeded pattern
+  of attachments is released **with the twin's own cut model** — the PCH electrode is put on
+  the attachment and energised past the dwell time, as a dissection would — so liver bed
+  appears in varied amounts and shapes (none, a run from the fundus, or a scattered subset);
+* before each frame both instruments are moved to seeded poses over the tissue (tool axis
+  from the arm's RCM, random roll, random jaw opening), so they occlude tissue as in surgery.
+
+Seeds: training uses seeds ≥ 1000, validation 900–999; the tests use 0–99.
+
+The lead wires the command: ``train = "sim.train_cli:register_cli"`` in pyproject's
+``surgex.commands`` entry-point group.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from sim.backend import SimBackend
+    from sim.config import SimConfig
+
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "TRAIN_SEED_START",
+    "VALIDATION_SEEDS",
+    "register_cli",
+    "render_twin_scene",
+    "train_segmentation",
+]
+
+FloatArray = npt.NDArray[np.float64]
+UInt8Array = npt.NDArray[np.uint8]
+
+TRAIN_SEED_START = 1000
+VALIDATION_SEEDS = range(900, 1000)
+DEFAULT_WEIGHTS = (
+    Path(__file__).resolve().parent.parent / "perception" / "weights" / "seg_unet.pt"
+)
+
+_CUT_TIME = 0.25  # s of energised dwell per release; the cut model needs t_dwell (0.2 s)
+_KEEP_ALIVE = 0.1  # s between ESU refreshes (the watchdog trips at 0.2 s)
+
+
+def _twin_config(base: SimConfig | None) -> SimConfig:
+    from sim.backend import DEFAULT_CONFIG
+    from sim.config import SimConfig, load_config
+
+    if base is None:
+        base = load_config(DEFAULT_CONFIG) if DEFAULT_CONFIG.exists() else SimConfig()
+    anatomy = base.anatomy.model_copy(update={"precut_attachments": 0})
+    return base.model_copy(update={"anatomy": anatomy})
+
+
+def _release_pattern(
+    rng: np.random.Generator, cuttable: int, min_released: int
+) -> list[int]:
+    """Which attachments to release: none, a run from the fundus, or a scattered subset."""
+    if cuttable <= 0:
+        return []
+    kind = rng.random()
+    low = min(max(min_released, 1), cuttable)
+    if kind < 0.15 and min_released == 0:
+        return []
+    count = int(rng.integers(low, cuttable + 1))
+    if kind < 0.55:
+        return list(range(count))
+    return sorted(int(k) for k in rng.choice(cuttable, size=count, replace=False))
+
+
+def _energise_at(backend: SimBackend, attachment: int) -> None:
+    from executive.devices.interfaces import EnergyMode
+    from executive.geometry import Pose
+
+    world = backend.world
+    where = world.attachment_locations()[attachment]
+    down = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    world.set_tool_pose_world("pch", Pose(where, down))
+    esu = backend.energy_unit
+    esu.on(EnergyMode.CUT)
+    end = backend.clock.now() + _CUT_TIME
+    while backend.clock.now() < end - 1e-9:
+        esu.keep_alive()
+        backend.clock.sleep_until(min(end, backend.clock.now() + _KEEP_ALIVE))
+    esu.off()
+
+
+def _tool_rotation(axis: FloatArray, roll: float) -> FloatArray:
+    z = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = math.cos(roll), math.sin(roll)
+    return np.column_stack([c * x + s * y, -s * x + c * y, z])
+
+
+def _place_instruments(backend: SimBackend, rng: np.random.Generator) -> None:
+    """Seeded tool poses over the tissue (or, now and then, pulled back out of view)."""
+    from executive.geometry import Pose
+
+    world = backend.world
+    anatomy = world.anatomy
+    centre = anatomy.centre
+    for tool, arm in (("fbf", world.fbf), ("pch", world.pch)):
+        rcm = arm.base_in_world.position
+        if rng.random() < 0.15:
+            target = rcm + 0.35 * (centre - rcm)  # retracted toward the port, mostly unseen
+        else:
+            x = centre[0] + rng.uniform(-0.045, 0.045)
+            y = centre[1] + rng.uniform(-0.035, 0.035)
+            z = float(anatomy.liver_height(x, y)) + rng.uniform(0.003, 0.03)
+            target = np.array([x, y, z])
+        axis = target - rcm + rng.normal(scale=0.01, size=3)  # a little off the RCM line
+        roll = rng.uniform(-math.pi, math.pi)
+        world.set_tool_pose_world(tool, Pose(target, _tool_rotation(axis, roll)))
+    world.fbf.jaw.servo_jp(float(np.radians(rng.uniform(5.0, 60.0))))
+
+
+def render_twin_scene(
+    seed: int,
+    frames_per_scene: int = 2,
+    config: SimConfig | None = None,
+    min_released: int = 0,
+) -> list[tuple[UInt8Array, UInt8Array]]:
+    """Labelled frames of one seeded twin scene: [(H×W×3 RGB, H×W label map of LABELS)].
+
+    Args:
+        seed: the twin's seed (anatomy, camera, light, colours) and of the augmentation.
+        frames_per_scene: frames with different instrument poses; released attachments stay.
+        config: twin settings (default ``config/sim.yaml``); its ``precut_attachments`` is
+            replaced by 0, the releases are drawn here.
+        min_released: at least this many attachments released (tests ask for liver bed).
+    """
+    from sim.backend import create
+
+    cfg = _twin_config(config)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
+    frames: list[tuple[UInt8Array, UInt8Array]] = []
+    with create(cfg, seed) as backend:
+        cuttable = len(backend.world.anatomy.boundary) - cfg.tissue.firm_neck_attachments
+        for k in _release_pattern(rng, cuttable, min_released):
+            _energise_at(backend, k)
+        for _ in range(frames_per_scene):
+            _place_instruments(backend, rng)
+            backend.clock.sleep_until(backend.clock.now() + 0.1)  # jaw lag, tissue settles
+            frame = backend.camera.capture(depth=False, labels=True, keypoints=False)
+            if frame.labels is None:
+                raise RuntimeError("the twin's camera returned no label map")
+            frames.append((np.asarray(frame.left), np.asarray(frame.labels)))
+    return frames
+
+
+def train_segmentation(
+    frames: int,
+    epochs: int,
+    out: Path,
+    validation_frames: int = 48,
+    frames_per_scene: int = 2,
+    cache: Path | None = None,
+    max_minutes: float | None = None,
+    max_steps: int | None = None,
+    log: Any = print,
+) -> dict[str, Any]:
+    """Render, train and save; returns the metadata written beside the weights."""
+    import json
+
+    from perception.train_seg import (
+        SegmentationDataset,
+        TrainConfig,
+        render_dataset,
+        save_weights,
+        train,
+    )
+
+    def renderer(seed: int) -> list[tuple[UInt8Array, UInt8Array]]:
+        return render_twin_scene(seed, frames_per_scene)
+
+    def progress(done: int, total: int) -> None:
+        if done % 50 < frames_per_scene or done == total:
+            log(f"  rendered {done}/{total}")
+
+    def dataset(name: str, seeds: range, count: int) -> SegmentationDataset:
+        path = None if cache is None else cache / f"seg_{name}_{count}x{frames_per_scene}.npz"
+        if path is not None and path.exists():
+            log(f"{name}: {path} (cached)")
+            return SegmentationDataset.load(path)
+        started = time.perf_counter()
+        log(f"{name}: rendering {count} frames from seeds {seeds.start}…")
+        data = render_dataset(renderer, seeds, count, progress=progress)
+        log(f"{name}: {time.perf_counter() - started:.0f} s")
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            data.save(path)
+        return data
+
+    train_seeds = range(TRAIN_SEED_START, TRAIN_SEED_START + 100_000)
+    train_set = dataset("train", train_seeds, frames)
+    validation_set = (
+        dataset("validation", VALIDATION_SEEDS, validation_frames) if validation_frames else None
+    )
+    config = TrainConfig(
+        epochs=epochs,
+        max_steps=max_steps,
+        max_seconds=None if max_minutes is None else 60.0 * max_minutes,
+    )
+    report = train(train_set, validation_set, config, log=log)
+    used = sorted({int(s) for s in train_set.seeds})
+    provenance = {
+        "data": "digital twin renders (sim.train_cli.render_twin_scene), 640x512",
+        "frames": frames,
+        "frames_per_scene": frames_per_scene,
+        "train_seeds": [used[0], used[-1]],
+        "validation_frames": validation_frames,
+        "validation_seeds": (
+            [] if validation_set is None
+            else [int(validation_set.seeds.min()), int(validation_set.seeds.max())]
+        ),
+        "command": f"surgex train seg --frames {frames} --epochs {epochs}",
+    }
+    weights, meta_path = save_weights(report, out, config, provenance)
+    log(f"wrote {weights} ({weights.stat().st_size / 1024:.0f} KiB) and {meta_path}")
+    metadata: dict[str, Any] = json.loads(meta_path.read_text())
+    return metadata
+
+
+def _train_seg(args: argparse.Namespace) -> int:
+    # Mesa's llvmpipe renders with one thread per core by default; the build machines are
+    # shared, so the renders use one, as the training does (torch.set_num_threads(1)).
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    train_segmentation(
+        frames=args.frames,
+        epochs=args.epochs,
+        out=args.out,
+        validation_frames=args.val_frames,
+        frames_per_scene=args.frames_per_scene,
+        cache=args.cache,
+        max_minutes=args.max_minutes,
+        max_steps=args.max_steps,
+        log=lambda line: print(line, file=sys.stderr, flush=True),
+    )
+    return 0
+
+
+def register_cli(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``train`` with its ``seg`` subcommand to an argparse subparsers object."""
+    parser = subparsers.add_parser("train", help="train the builtin perception networks")
+    commands = parser.add_subparsers(dest="train_command", required=True)
+    seg = commands.add_parser(
+        "seg", help="train the segmentation network on renders of the digital twin"
+    )
+    seg.add_argument("--frames", type=int, default=640, help="training frames (seeds ≥ 1000)")
+    seg.add_argument("--epochs", type=int, default=14)
+    seg.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help="weights file (.pt)")
+    seg.add_argument(
+        "--val-frames", type=int, default=48, help="validation frames (seeds 900–999)"
+    )
+    seg.add_argument("--frames-per-scene", type=int, default=2)
+    seg.add_argument("--cache", type=Path, default=None, help="keep rendered data sets here")
+    seg.add_argument("--max-minutes", type=float, default=None, help="training time limit")
+    seg.add_argument("--max-steps", type=int, default=None, help="optimiser step limit")
+    seg.set_defaults(func=_train_seg)
+    return parser  # type: ignore[no-any-return]
