@@ -48,7 +48,9 @@ esu:
 arms:
   psm2:                           # left arm, grasping
     tool: fbf
-    base_offset: ["-90 mm", "30 mm", "110 mm"]
+    # RCM on the left (world -y; the camera sees +y, the interface and the PCH, on the right).
+    # At +30 mm it sat on the boundary's side, so the shaft crossed the interface in the view.
+    base_offset: ["-90 mm", "-30 mm", "110 mm"]
     home_offset: ["-15 mm", "0 mm", "25 mm"]
     bias_translation: "3 mm"
     bias_rotation: "2 deg"

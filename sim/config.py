@@ -143,7 +143,7 @@ class ArmConfig(_Model):
 def _default_arms() -> dict[str, ArmConfig]:
     return {
         "psm2": ArmConfig(
-            tool="fbf", base_offset=(-0.09, 0.03, 0.11), home_offset=(-0.015, 0.0, 0.025)
+            tool="fbf", base_offset=(-0.09, -0.03, 0.11), home_offset=(-0.015, 0.0, 0.025)
         ),
         "psm1": ArmConfig(
             tool="pch", base_offset=(0.09, 0.03, 0.11), home_offset=(0.015, 0.02, 0.025)

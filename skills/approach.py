@@ -23,7 +23,14 @@ Positions are *true* positions: the tip from :meth:`~executive.skill.ArmHandle.t
 not land the jaws beside the grasp point. With ``--no-visual-correction`` the runtime's
 correction is disabled and the same calls fall back to raw kinematics.
 
-The target is re-read from every new Scene (the tissue moves while the tool approaches).
+The target is re-read from every new Scene (the tissue moves while the tool approaches), but a
+target that *jumps* by more than ``max_target_jump`` from the last accepted one is not followed:
+tissue moves millimetres per second, while a gallbladder mask that the approaching instrument
+splits in two (its shaft and jaws cross the organ in the camera view) moves the Scene's grasp
+point by a centimetre from one frame to the next, back and forth. Chasing both left the tip
+hovering between two approach lines (the twin, seed 3). Such a Scene keeps the last accepted
+target; ``max_rejected`` consecutive Scenes without an acceptable one fail the skill (the
+tree's retry lifts the tool off and looks again).
 FAILURE: no Scene / stale Scene, no target in it, the instrument's tip track lost (vision no
 longer sees the tool, so its correction cannot be trusted), or a goal outside the workspace
 (the driver refuses it: ``TargetRefused``). SUCCESS when the true tip is within ``tolerance``
@@ -49,6 +56,7 @@ from skills.boundary_targets import first_target
 from skills.frames import ToolAxis, tool_axis
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
+    SceneCounter,
     instrument_of,
     scene_problem,
     track_problem,
@@ -76,6 +84,14 @@ class ApproachParams(BaseModel):
         description="arrive only once the visual bias estimate has converged (if enabled)",
     )
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+    max_target_jump: Length = Field(
+        default=0.003, gt=0,
+        description="a target further than this from the last accepted one is not followed",
+    )
+    max_rejected: int = Field(
+        default=10, ge=1,
+        description="consecutive Scenes with a jumped target before the skill fails",
+    )
 
 
 def scene_target(scene: Scene, target: str) -> FloatArray | None:
@@ -121,6 +137,9 @@ class Approach(Skill[ApproachParams]):
         self._rotation = start.rotation
         self._direction = tool_axis(start.rotation, self.params.along)
         self._instrument = instrument_of(arm)
+        self._target: FloatArray | None = None
+        self._rejected = 0
+        self._scenes = SceneCounter()
 
     def on_tick(self) -> Status:
         scene = self.scene
@@ -135,6 +154,12 @@ class Approach(Skill[ApproachParams]):
         if target is None:
             why = "; ".join(scene.errors) or "not in the Scene"
             return self.fail(f"no target: {self.params.target} ({why})")
+        target = self._accepted(scene, target)
+        if target is None:
+            return self.fail(
+                f"target unstable: {self.params.target} jumped more than "
+                f"{self.params.max_target_jump * 1e3:.1f} mm in {self._rejected} consecutive "
+                "Scenes (occluded or split mask?)")
         goal = target + self._direction * self.params.offset
         arm = self.arm(self.params.arm)
         arm.driver.check_target(Pose(goal, self._rotation))  # refuse at once, not on arrival
@@ -145,6 +170,18 @@ class Approach(Skill[ApproachParams]):
         waypoint = waypoint_on_line(tip, goal, self._direction, self.params.line_tolerance)
         arm.servo_to(Pose(waypoint, self._rotation), max_speed=self.params.speed)
         return Status.RUNNING
+
+    def _accepted(self, scene: Scene, target: FloatArray) -> FloatArray | None:
+        """The target to steer to: ``target`` unless it jumped away from the last accepted one;
+        ``None`` after ``max_rejected`` consecutive new Scenes with a jumped target."""
+        last = self._target
+        if last is None or float(np.linalg.norm(target - last)) <= self.params.max_target_jump:
+            self._target = target
+            self._rejected = 0
+            return target
+        if self._scenes.is_new(scene):
+            self._rejected += 1
+        return None if self._rejected >= self.params.max_rejected else last
 
     def _correction_settled(self, arm: Any) -> bool:
         """Whether ``true_pose`` can be trusted for arrival: no correction in this run, a

@@ -15,6 +15,13 @@ root:
   sequence:
     name: cholecystectomy_dissection
     children:
+      # The boundary must be seen before anything moves; while the forceps approaches and
+      # grasps it covers part of the gallbladder, so "boundary visible" is a precondition here,
+      # not a guard over the whole preparation: the skills check their own targets on every
+      # Scene (and fail into grasp_attempts' recovery), the guard keeps the data fresh.
+      - condition: scene_fresh
+        name: boundary_seen
+        params: {max_age: 300 ms, min_boundary_points: 5}
       - guard:
           name: ready_to_start
           conditions:
@@ -22,8 +29,8 @@ root:
               params: {arm: psm1}
             - condition: arm_ready
               params: {arm: psm2}
-            - condition: scene_fresh
-              params: {max_age: 300 ms, min_boundary_points: 5}
+            - condition: scene_fresh       # fresh data; the boundary is the skills' to check
+              params: {max_age: 300 ms, min_boundary_points: 0}
             - condition: in_workspace
               params: {arm: psm1}
             - condition: in_workspace

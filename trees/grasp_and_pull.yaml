@@ -20,14 +20,19 @@ root:
     conditions:
       - condition: arm_ready
         params: {arm: psm2}
-      - condition: scene_fresh
-        params: {max_age: 300 ms, min_boundary_points: 5}
+      - condition: scene_fresh       # fresh data; the boundary is the skills' to check
+        params: {max_age: 300 ms, min_boundary_points: 0}
       - condition: in_workspace
         params: {arm: psm2}
     child:
       sequence:
         name: grasp_and_pull
         children:
+          # Seen before the forceps moves; during the approach and grasp the forceps covers
+          # part of the gallbladder, and each skill checks its own target in every Scene.
+          - condition: scene_fresh
+            name: boundary_seen
+            params: {max_age: 300 ms, min_boundary_points: 5}
           - timeout:
               duration: 20 s
               child:

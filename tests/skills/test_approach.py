@@ -117,3 +117,46 @@ def test_approach_preempted_runs_its_safe_stop() -> None:
     assert end_of(rig)["reason"] == "preempted"
     assert safe_stops(rig)[0]["arms"] == ["psm2"]
     assert last_command_is_hold(rig, "psm2")
+
+
+def _flipping(offset: float, *, every_other: bool) -> LiveScenes:
+    """Scenes whose grasp point is moved ``offset`` along x: every other frame, or from 0.5 s
+    on (an approaching shaft that splits the gallbladder mask moves it that way)."""
+
+    def build(t: float, rig: object) -> object:
+        scene = make_scene(t, shape="curved", latency=LATENCY)
+        frame = round(t / 0.1)
+        moved = frame % 2 == 1 if every_other else t >= 0.5
+        if not moved:
+            return scene
+        return dataclasses.replace(scene, grasp_point=grasp_point() + [offset, 0.0, 0.0])
+
+    return LiveScenes(build)  # type: ignore[arg-type]
+
+
+def test_approach_is_not_pulled_around_by_a_grasp_point_that_flips_between_frames() -> None:
+    # Bug (twin, seed 3): the FBF's shaft split the gallbladder mask, the grasp point flipped
+    # ~1 cm between the two halves every frame, and the tip hovered between two approach lines
+    # until the timeout. A jump beyond max_target_jump is not followed.
+    scenes = _flipping(0.010, every_other=True)
+    rig = run(rig_with(one_skill_tree("approach", GRASP), scenes))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008
+
+
+def test_approach_fails_when_the_target_stays_jumped() -> None:
+    scenes = _flipping(0.010, every_other=False)
+    rig = run(rig_with(one_skill_tree("approach", {**GRASP, "speed": "1 mm/s"}), scenes))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("target unstable: grasp_point jumped more than 3.0 mm")
+    assert last_command_is_hold(rig, "psm2")
+
+
+def test_approach_follows_a_target_that_moves_slowly() -> None:
+    def build(t: float, rig: object) -> object:  # tissue drifting 2 mm/s along x
+        scene = make_scene(t, shape="curved", latency=LATENCY)
+        return dataclasses.replace(scene, grasp_point=grasp_point() + [0.002 * t, 0.0, 0.0])
+
+    rig = run(rig_with(one_skill_tree("approach", GRASP), LiveScenes(build)))  # type: ignore[arg-type]
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert camera_tip(rig, "psm2")[0] - grasp_point()[0] > 0.002

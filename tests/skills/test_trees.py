@@ -10,6 +10,7 @@ is no boundary at all.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -107,3 +108,48 @@ def test_cholecystectomy_dissection_runs_to_separation_and_retracts() -> None:
     assert ends["retract_hook"]["reason"] == "succeeded"
     assert ends["lift_gallbladder"]["reason"] == "succeeded"
     assert rig.named("round.start")
+
+
+
+def rig_seeing(name: str, view: Callable[[Scene, float], Scene]) -> Rig:
+    """``rig_for``, with every Scene of the tissue model passed through ``view(scene, t)``."""
+    tissue = Tissue()
+    live = LiveScenes(lambda t, rig: view(tissue(t, rig), t))
+    loaded = load_tree(TREES / name, skills=registry.skills, conditions=registry.conditions)
+    rig = Rig.from_loaded(loaded, scenes=live)
+    live.rig = rig
+    rig.arms["psm2"].jaw.holding_tissue = True
+    return rig
+
+
+def test_preparation_rides_out_a_boundary_hidden_by_the_forceps() -> None:
+    # Bug (twin, seed 3): the forceps' shaft and jaws covered the boundary during the approach,
+    # and a `min_boundary_points` guard over the whole preparation failed the run. The boundary
+    # is now a precondition (boundary_seen) and, during the approach, each skill checks its own
+    # target in every Scene; the guards keep the data fresh.
+    def occluded(scene: Scene, t: float) -> Scene:
+        if 1.0 <= t < 1.5:
+            return dataclasses.replace(scene, boundary_points=scene.boundary_points[:0])
+        return scene
+
+    rig = rig_seeing("cholecystectomy_dissection.yaml", occluded)
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal or any(
+        e["node"].endswith("pull_straight") for e in r.named("node.end")), max_ticks=1200)
+    assert not rig.named("guard.trip"), rig.named("guard.trip")
+    pulled = [e for e in rig.named("node.end") if e["node"].endswith("pull_straight")]
+    assert pulled, rig.supervisor.reason
+    assert pulled[-1]["reason"] == "succeeded", rig.supervisor.reason
+
+
+def test_cholecystectomy_dissection_does_not_move_without_a_boundary() -> None:
+    rig = rig_seeing("cholecystectomy_dissection.yaml", lambda scene, t: dataclasses.replace(
+        scene, boundary_points=scene.boundary_points[:0]))
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=50)
+    assert rig.state is RunState.FAILED
+    statuses = [e for e in rig.named("node.status") if e["node"].endswith("boundary_seen")]
+    assert statuses
+    assert statuses[-1]["new"] == "FAILURE", statuses
+    assert not rig.arms["psm1"].servo_goals
+    assert not rig.arms["psm2"].servo_goals
