@@ -84,31 +84,21 @@ class Rig:
         cls,
         text: str,
         *,
-        autonomy: Autonomy = Autonomy.FULL,
-        auto_confirm: bool = False,
-        scenes: Sequence[Scene] | Callable[[float], Scene | None] | None = None,
-        energy_limits: EnergyLimits | None = None,
-        motion_limits: MotionLimits | None = None,
-        rate_hz: float = 10.0,
-        monitors: Sequence[tuple[str, Monitor]] = (),
         skills: Registry[Any] | None = None,
         conditions: Registry[Any] | None = None,
         directory: Path | None = None,
-        bias: Mapping[str, Pose] | None = None,
-        visual_correction: bool = True,
+        **options: Any,
     ) -> Rig:
-        """Write ``text`` to a tree file, load, validate and build it, and wire it up."""
+        """Write ``text`` to a tree file, load, validate and build it, and wire it up.
+
+        ``options`` are those of :meth:`from_loaded`.
+        """
         folder = directory or Path(tempfile.mkdtemp(prefix="surgex-rig-"))
         path = folder / "tree.yaml"
         path.write_text(text)
         loaded = load_tree(path, skills=skills or registry.skills,
                            conditions=conditions or registry.conditions)
-        return cls.from_loaded(
-            loaded, autonomy=autonomy, auto_confirm=auto_confirm, scenes=scenes,
-            energy_limits=energy_limits, motion_limits=motion_limits, rate_hz=rate_hz,
-            monitors=monitors, skills=skills, conditions=conditions, bias=bias,
-            visual_correction=visual_correction,
-        )
+        return cls.from_loaded(loaded, skills=skills, conditions=conditions, **options)
 
     @classmethod
     def from_loaded(
