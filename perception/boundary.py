@@ -55,6 +55,7 @@ import enum
 import heapq
 import math
 from dataclasses import dataclass, field, replace
+from itertools import pairwise
 from typing import Any, Literal, TypeVar, cast
 
 import cv2
@@ -126,6 +127,22 @@ class BoundaryParams(BaseModel):
         0.15, ge=0.0, lt=1.0, description="skip this fraction of the skeleton-boundary distance"
     )
     min_frame_points: int = Field(20, ge=4)
+    end_corner_deg: float = Field(
+        35.0,
+        gt=0.0,
+        le=180.0,
+        description="the interface ends where the contour turns by more than this over "
+        "end_corner_chord on each side (180: never)",
+    )
+    end_corner_chord: float = Field(
+        0.003, gt=0.0, description="chord each side of a contour point for its turning, m"
+    )
+    occluder_merge_px: int = Field(
+        2, ge=0, description="gallbladder pieces this close to a shared instrument are one organ"
+    )
+    occlusion_note_fraction: float = Field(
+        0.05, ge=0.0, le=1.0, description="this much of the contour occluded: DEGRADED, noted"
+    )
     grasp_fraction: float = Field(0.5, ge=0.0, le=1.0)
     grasp_offset: float = Field(0.0, description="along the grasping direction (-normal), m")
 
@@ -146,6 +163,7 @@ class BoundaryResult:
         side: which side of the skeleton (as seen in the image) the boundary lies on.
         contour_points: full-resolution contour pixels of the gallbladder.
         adjacent_points: contour pixels that passed the 3D adjacency test (both sides).
+        occluded_points: contour pixels hidden by an instrument (neither boundary nor free).
         cloud_valid_fraction: fraction of (sampled) gallbladder pixels with a finite point.
         quality: OK, DEGRADED (see ``notes``) or NONE (see ``error``).
         error: why there is no boundary, or ``None``.
@@ -163,6 +181,7 @@ class BoundaryResult:
     side: Literal["right", "left"] | None = None
     contour_points: int = 0
     adjacent_points: int = 0
+    occluded_points: int = 0
     cloud_valid_fraction: float = 0.0
     quality: BoundaryQuality = BoundaryQuality.NONE
     error: str | None = None
@@ -197,9 +216,12 @@ def extract_boundary(
     liver_bed: npt.ArrayLike | None,
     cloud: npt.ArrayLike,
     params: BoundaryParams | None = None,
+    *,
+    instruments: npt.ArrayLike | None = None,
 ) -> BoundaryResult:
     """Boundary extraction with crop and downsampled skeleton (the production path)."""
-    return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(), fast=True)
+    return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(),
+                    instruments, fast=True)
 
 
 def extract_boundary_naive(
@@ -208,9 +230,12 @@ def extract_boundary_naive(
     liver_bed: npt.ArrayLike | None,
     cloud: npt.ArrayLike,
     params: BoundaryParams | None = None,
+    *,
+    instruments: npt.ArrayLike | None = None,
 ) -> BoundaryResult:
     """The same pipeline with a full-frame Lee skeleton, no crop, no downsampling (baseline)."""
-    return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(), fast=False)
+    return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(),
+                    instruments, fast=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -238,6 +263,7 @@ def _extract(
     liver_bed: npt.ArrayLike | None,
     cloud_in: npt.ArrayLike,
     params: BoundaryParams,
+    instruments: npt.ArrayLike | None,
     *,
     fast: bool,
 ) -> BoundaryResult:
@@ -246,13 +272,18 @@ def _extract(
         return BoundaryResult(error=f"cloud must be a float H×W×3 array, got {cloud.shape}")
     shape = (int(cloud.shape[0]), int(cloud.shape[1]))
     masks: list[BoolArray] = []
-    for name, value in (("gallbladder", gallbladder), ("liver", liver), ("liver_bed", liver_bed)):
+    for name, value in (("gallbladder", gallbladder), ("liver", liver), ("liver_bed", liver_bed),
+                        ("instruments", instruments)):
         mask = _as_mask(value, shape, name)
         if isinstance(mask, str):
             return BoundaryResult(error=mask)
         masks.append(mask)
-    gb_mask, liver_mask, bed_mask = masks
+    gb_mask, liver_mask, bed_mask, occluder = masks
     attached_to = liver_mask | bed_mask
+    occluded = instruments is not None and bool(occluder.any())
+    if occluded:
+        occluder = occluder & ~gb_mask
+        attached_to &= ~occluder
 
     # 1. Largest outer contour; holes are filled by redrawing it.
     contours, _ = cv2.findContours(
@@ -261,6 +292,8 @@ def _extract(
     if not contours:
         return BoundaryResult(error="gallbladder mask is empty")
     contour_cv = max(contours, key=lambda c: (cv2.contourArea(c), len(c)))
+    if occluded:
+        contour_cv = _merge_occluded_pieces(contours, contour_cv, gb_mask, occluder, params)
     x, y, w, h = cv2.boundingRect(contour_cv)
     if fast:
         m = params.crop_margin_px
@@ -284,6 +317,8 @@ def _extract(
         return BoundaryResult(error="gallbladder skeleton is empty")
     skel_xyz_all = cloud[skel_px[:, 1], skel_px[:, 0]].astype(np.float64)
     skel_valid = np.all(np.isfinite(skel_xyz_all), axis=1)
+    if occluded:  # the cloud there is the instrument, not the organ
+        skel_valid &= ~occluder[skel_px[:, 1], skel_px[:, 0]]
     skeleton_pixels = skel_px[skel_valid]
     skeleton_points = skel_xyz_all[skel_valid]
 
@@ -291,6 +326,8 @@ def _extract(
     sample_px = _strided_mask_pixels(filled, params.frame_stride_px, x0, y0)
     sample_xyz = cloud[sample_px[:, 1], sample_px[:, 0]].astype(np.float64)
     sample_valid = np.all(np.isfinite(sample_xyz), axis=1)
+    if occluded:
+        sample_valid &= ~occluder[sample_px[:, 1], sample_px[:, 0]]
     valid_fraction = float(sample_valid.mean()) if sample_valid.size else 0.0
     if skeleton_points.shape[0] == 0:
         return BoundaryResult(
@@ -305,6 +342,8 @@ def _extract(
         contour = contour[::-1].copy()
     contour_xyz = cloud[contour[:, 1], contour[:, 0]].astype(np.float64)
     contour_valid = np.all(np.isfinite(contour_xyz), axis=1)
+    if occluded:
+        contour_valid &= ~occluder[contour[:, 1], contour[:, 0]]
     partial = BoundaryResult(
         skeleton_points=skeleton_points,
         skeleton_pixels=skeleton_pixels,
@@ -315,11 +354,13 @@ def _extract(
                                       skeleton_pixels)
     if metres_per_px is None:
         return replace(partial, error="no valid 3D points on the gallbladder contour")
-    adjacent = _adjacent_to_liver(
-        contour, contour_xyz, contour_valid, attached_to, cloud, metres_per_px, params
+    adjacent, hidden = _adjacent_to_liver(
+        contour, contour_xyz, contour_valid, attached_to, occluder if occluded else None, cloud,
+        metres_per_px, params,
     )
     n_adjacent = int(np.count_nonzero(adjacent))
-    partial = replace(partial, adjacent_points=n_adjacent)
+    n_hidden = int(np.count_nonzero(hidden))
+    partial = replace(partial, adjacent_points=n_adjacent, occluded_points=n_hidden)
     if n_adjacent == 0:
         return replace(
             partial,
@@ -331,7 +372,9 @@ def _extract(
     centre_2d, axis_2d, right_2d = _skeleton_axis(skel_px, filled, x0, y0)
     offsets = (contour - centre_2d) @ right_2d
     merge_px = round(params.merge_gap / metres_per_px)
-    runs = _contact_runs(adjacent, merge_px, params.min_run_points)
+    # Occluded contour is unknown, not a gap: gaps are counted in visible contour points.
+    visible_before = np.concatenate(([0], np.cumsum(~hidden)))
+    runs = _contact_runs(adjacent, merge_px, params.min_run_points, visible_before)
     if not runs:
         return replace(
             partial, error="contact with liver is only in isolated points (noise), no run"
@@ -344,6 +387,11 @@ def _extract(
         run_side.append(side_of_run)
         contact[side_of_run] += run.size
     notes: list[str] = []
+    if n_hidden and n_hidden >= params.occlusion_note_fraction * contour.shape[0]:
+        notes.append(
+            f"{100.0 * n_hidden / contour.shape[0]:.0f} % of the gallbladder contour is occluded "
+            "by instruments (counted as neither boundary nor free edge)"
+        )
     if params.side == "auto":
         side: Literal["right", "left"] = "right" if contact["right"] >= contact["left"] else "left"
     else:
@@ -359,7 +407,8 @@ def _extract(
     kept = np.sort(np.concatenate([r for r, s in zip(runs, run_side, strict=True) if s == side]))
 
     # 6. Clockwise order starting after the largest gap.
-    kept = _start_after_largest_gap(kept, contour.shape[0])
+    kept = _start_after_largest_gap(kept, visible_before)
+    kept = _between_end_corners(kept, contour, metres_per_px, params)
     boundary_pixels = contour[kept]
     boundary_points = contour_xyz[kept]
     partial = replace(
@@ -576,11 +625,19 @@ def _adjacent_to_liver(
     contour_xyz: FloatArray,
     contour_valid: BoolArray,
     attached_to: BoolArray,
+    occluder: BoolArray | None,
     cloud: npt.NDArray[np.floating],
     metres_per_px: float,
     params: BoundaryParams,
-) -> BoolArray:
-    """Contour pixels whose outward rays reach liver/liver bed within the 3D distance."""
+) -> tuple[BoolArray, BoolArray]:
+    """Contour pixels whose outward rays reach liver/liver bed within the 3D distance.
+
+    Also returns the contour pixels hidden by an instrument (``occluder``): those on or next
+    to instrument pixels and those whose normal ray runs into an instrument before any liver
+    (what lies behind it is unknown), unless a ray found liver within the distance anyway.
+    A ray stops at the first liver *or instrument* pixel: crossing a thin shaft to the liver
+    beyond it would turn a notch in the organ's outline into liver contact.
+    """
     n = contour.shape[0]
     h, w = attached_to.shape
     k = min(params.tangent_half_window, max(1, (n - 1) // 2))
@@ -596,18 +653,28 @@ def _adjacent_to_liver(
     u0, v0 = contour.min(axis=0) - reach - 1
     u1, v1 = contour.max(axis=0) + reach + 2
     u0, v0, u1, v1 = max(0, int(u0)), max(0, int(v0)), min(w, int(u1)), min(h, int(v1))
+    touching = np.zeros(n, dtype=bool)
+    if occluder is not None:
+        near_occluder = cv2.dilate(occluder.view(np.uint8), np.ones((3, 3), np.uint8))
+        touching = near_occluder[contour[:, 1], contour[:, 0]] > 0
     window = np.ascontiguousarray(~attached_to[v0:v1, u0:u1]).view(np.uint8)
     if window.all():
-        return np.zeros(n, dtype=bool)
+        return np.zeros(n, dtype=bool), touching
     to_liver = cv2.distanceTransform(window, cv2.DIST_L2, cv2.DIST_MASK_3)
     near = to_liver[contour[:, 1] - v0, contour[:, 0] - u0] <= reach
     candidates = np.nonzero(contour_valid & near)[0]
     base = contour[candidates].astype(np.float64)
     origin_xyz = contour_xyz[candidates]
     nrm = normal[candidates]
-    flat_mask = attached_to.reshape(-1)
+    # 1: liver or liver bed, 2: instrument (a ray stops there, blocked), 0: anything else.
+    code: npt.NDArray[np.uint8] | None = None
+    if occluder is not None:
+        code = np.asarray(attached_to.view(np.uint8) | (occluder.view(np.uint8) << 1),
+                          dtype=np.uint8)
+    flat_mask = attached_to.reshape(-1) if code is None else code.reshape(-1)
     flat_cloud = cloud.reshape(-1, 3)
     best = np.full(candidates.size, np.inf)
+    blocked_normal = np.zeros(candidates.size, dtype=bool)
     cone = math.radians(params.adjacency_cone_deg)
     angles = (0.0,) if cone == 0.0 else (0.0, -cone, cone)
     # Two passes: most attached points touch liver within a few pixels, so a short march settles
@@ -622,15 +689,20 @@ def _adjacent_to_liver(
         for steps in (np.arange(0, short + 1.0), np.arange(short + 1.0, reach + 1.0)):
             if pending.size == 0 or steps.size == 0:
                 break
-            found = _nearest_hit_distance(
+            found, blocked = _nearest_hit_distance(
                 base[pending], du[pending], dv[pending], origin_xyz[pending], steps,
                 flat_mask, flat_cloud, w, h,
             )
             best[pending] = np.minimum(best[pending], found)
-            pending = pending[~np.isfinite(found)]
+            if angle == 0.0:
+                blocked_normal[pending[blocked]] = True
+            pending = pending[~np.isfinite(found) & ~blocked]
     adjacent = np.zeros(n, dtype=bool)
     adjacent[candidates] = best <= params.adjacency_distance
-    return adjacent
+    hidden = touching.copy()
+    hidden[candidates[blocked_normal]] = True
+    hidden &= ~adjacent
+    return adjacent, hidden
 
 
 def _nearest_hit_distance(
@@ -639,20 +711,34 @@ def _nearest_hit_distance(
     dv: FloatArray,
     origin_xyz: FloatArray,
     steps: FloatArray,
-    flat_mask: BoolArray,
+    flat_mask: npt.NDArray[np.uint8] | BoolArray,
     flat_cloud: npt.NDArray[np.floating],
     w: int,
     h: int,
-) -> FloatArray:
-    """3D distance from each ray's origin to the first liver pixels along it (inf: none)."""
+) -> tuple[FloatArray, BoolArray]:
+    """3D distance from each ray's origin to the first liver pixels along it (inf: none).
+
+    ``flat_mask``: bool (liver or not), or uint8 coding pixels 1 (liver), 2 (instrument) or 0;
+    a ray whose first coded pixel is an instrument is *blocked*: distance inf, second return
+    value True.
+    """
     u = np.rint(base[:, 0:1] + du[:, None] * steps).astype(np.intp)
     v = np.rint(base[:, 1:2] + dv[:, None] * steps).astype(np.intp)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     flat = np.where(inside, v * w + u, 0)
-    hit = inside & flat_mask[flat]
     rows = np.arange(base.shape[0])
-    first = np.argmax(hit, axis=1)
-    has_hit = hit[rows, first]
+    if flat_mask.dtype == np.bool_:
+        hit = inside & flat_mask[flat]
+        first = np.argmax(hit, axis=1)
+        has_hit = hit[rows, first]
+        blocked = np.zeros(base.shape[0], dtype=bool)
+    else:
+        coded = np.where(inside, flat_mask[flat], 0)
+        first = np.argmax(coded > 0, axis=1)
+        first_code = coded[rows, first]
+        blocked = first_code == 2
+        has_hit = first_code == 1
+        hit = coded == 1
     best = np.full(base.shape[0], np.inf)
     last = steps.size - 1
     # The first few liver pixels along the ray: the very first sits on a mask edge, where
@@ -665,7 +751,7 @@ def _nearest_hit_distance(
         idx = rows[ok]
         distance = np.linalg.norm(flat_cloud[flat[idx, j[ok]]] - origin_xyz[idx], axis=1)
         best[idx] = np.minimum(best[idx], np.where(np.isfinite(distance), distance, np.inf))
-    return best
+    return best, blocked
 
 
 def _skeleton_axis(
@@ -697,16 +783,35 @@ def _skeleton_axis(
     return centre, np.asarray(direction, dtype=np.float64), right
 
 
-def _contact_runs(adjacent: BoolArray, merge_px: int, min_points: int) -> list[IntArray]:
-    """Indices of adjacent contour points grouped into circular runs, small gaps bridged."""
+def _visible_between(indices: IntArray, visible_before: IntArray) -> IntArray:
+    """Visible contour points strictly between each index and the next one, circularly.
+
+    ``visible_before[i]`` = visible points among contour points ``0 .. i-1`` (length n + 1).
+    """
+    n = visible_before.size - 1
+    nxt = _ahead(indices, 1)
+    start = visible_before[np.minimum(indices + 1, n)]
+    between = visible_before[nxt] - start
+    wraps = nxt <= indices
+    between[wraps] += visible_before[n]
+    return np.asarray(between, dtype=np.int64)
+
+
+def _contact_runs(
+    adjacent: BoolArray, merge_px: int, min_points: int, visible_before: IntArray
+) -> list[IntArray]:
+    """Indices of adjacent contour points grouped into circular runs, small gaps bridged.
+
+    A gap is measured in *visible* contour points, so a stretch hidden by an instrument does
+    not split a run.
+    """
     n = adjacent.size
     hits = np.nonzero(adjacent)[0]
     if hits.size == 0:
         return []
     if hits.size == n:
         return [hits]
-    # Gaps (in contour points) between consecutive hits, circularly.
-    gaps = (_ahead(hits, 1) - hits) % n - 1
+    gaps = _visible_between(hits, visible_before)
     breaks = np.nonzero(gaps > merge_px)[0]
     if breaks.size == 0:
         return [hits] if hits.size >= min_points else []
@@ -737,13 +842,103 @@ def _split_two_sided_runs(
     return out
 
 
-def _start_after_largest_gap(indices: IntArray, n: int) -> IntArray:
-    """Sorted circular indices, rotated to start just after their largest circular gap."""
+def _start_after_largest_gap(indices: IntArray, visible_before: IntArray) -> IntArray:
+    """Sorted circular indices, rotated to start just after their largest circular gap.
+
+    Gaps are counted in visible contour points: an occluded stretch is not where the
+    interface ends.
+    """
     if indices.size <= 1:
         return indices
-    gaps = (_ahead(indices, 1) - indices) % n
+    gaps = _visible_between(indices, visible_before)
     start = (int(np.argmax(gaps)) + 1) % indices.size
     return np.asarray(_ahead(indices, start), dtype=np.int64)
+
+
+def _between_end_corners(
+    kept: IntArray, contour: IntArray, metres_per_px: float, params: BoundaryParams
+) -> IntArray:
+    """The stretch of the ordered boundary between its corners (the interface's ends).
+
+    Where a sac lies flat on the liver, the free contour beyond each end of the attachment is
+    within the 3D distance of liver just like the attached edge, and the contact run goes on
+    round the organ's end. The attached interface is a smooth curve and the organ's outline
+    turns sharply where it ends (the end of the sac meets its attached side at a corner): the
+    turning of the contour, measured between chords of ``end_corner_chord`` on each side, peaks
+    there. The run is cut at every peak above ``end_corner_deg`` that has a full chord on both
+    sides and more than 1.5 chords of run beyond it (a run that merely ends on a rounded tip
+    has no such peak), and the longest piece
+    (in the image) is kept.
+    """
+    if kept.size < 5 or params.end_corner_deg >= 180.0:
+        return kept
+    p = contour[kept].astype(np.float64)
+    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+    chord = params.end_corner_chord / metres_per_px
+    if s[-1] < 3.0 * chord:
+        return kept
+    back = np.stack((np.interp(s - chord, s, p[:, 0]), np.interp(s - chord, s, p[:, 1])), 1)
+    ahead = np.stack((np.interp(s + chord, s, p[:, 0]), np.interp(s + chord, s, p[:, 1])), 1)
+    a, b = p - back, ahead - p
+    norm = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    cosine = np.einsum("ij,ij->i", a, b) / np.maximum(norm, 1e-12)
+    turning = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    # A corner cuts off a run past the end only when there is more than a chord beyond it:
+    # a run ending on a rounded tip turns sharply within its last chord, and keeps it.
+    margin = 1.5 * chord
+    interior = (s >= margin) & (s <= s[-1] - margin) & (norm > 0)
+    sharp = interior & (turning > params.end_corner_deg)
+    if not sharp.any():
+        return kept
+    # One apex per stretch above the threshold: its largest turning.
+    idx = np.nonzero(sharp)[0]
+    groups = np.split(idx, np.nonzero(np.diff(idx) > 1)[0] + 1)
+    apexes = [int(g[np.argmax(turning[g])]) for g in groups]
+    cuts = [0, *apexes, kept.size - 1]
+    a0, b0 = max(pairwise(cuts), key=lambda ab: s[ab[1]] - s[ab[0]])
+    return kept[a0 : b0 + 1]
+
+
+def _merge_occluded_pieces(
+    contours: Any,
+    largest: Any,
+    gb_mask: BoolArray,
+    occluder: BoolArray,
+    params: BoundaryParams,
+) -> Any:
+    """Outer contour of the organ with the instruments over it counted as organ.
+
+    An instrument crossing the gallbladder cuts its mask into pieces (the largest of which may
+    be the wrong half) or notches its outline. Pieces connected to the largest one through an
+    instrument (within ``occluder_merge_px``) are taken together, and the instrument pixels
+    inside their convex hull are filled in: they hide organ, not background. The contour
+    pixels on or next to the instrument are then flagged occluded by the adjacency step.
+    """
+    occ_u8 = occluder.view(np.uint8)
+    k = params.occluder_merge_px
+    touch = np.asarray(
+        cv2.dilate(occ_u8, np.ones((2 * k + 1, 2 * k + 1), np.uint8)) if k else occ_u8,
+        dtype=np.uint8,
+    )
+    if len(contours) > 1:
+        _, labels = cv2.connectedComponents((gb_mask.view(np.uint8) | touch), connectivity=8)
+        u, v = largest[0, 0]
+        organ = labels[v, u]
+        pieces = [c for c in contours if labels[c[0, 0, 1], c[0, 0, 0]] == organ]
+    else:
+        pieces = [largest]
+    hull = cv2.convexHull(np.concatenate(pieces))
+    x, y, w, h = cv2.boundingRect(hull)
+    merged = np.zeros((h, w), dtype=np.uint8)
+    cv2.fillConvexPoly(merged, hull - np.array([x, y], dtype=hull.dtype), 1)
+    merged &= occ_u8[y : y + h, x : x + w]
+    if not merged.any() and len(pieces) == 1:
+        return largest
+    cv2.drawContours(merged, pieces, -1, 1, thickness=cv2.FILLED, offset=(-x, -y))
+    found, _ = cv2.findContours(merged, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x, y))
+    if not found:
+        return largest
+    return max(found, key=lambda c: (cv2.contourArea(c), len(c)))
 
 
 def _arc_weights(points: FloatArray) -> FloatArray:

@@ -5,6 +5,13 @@ mixes instrument and tissue depth, or is NaN. Taking the median of a small windo
 points far from it (a MAD test on the distance to the window median) keeps the instrument's depth
 and drops the background's. When too few valid points remain, the answer is NaN: an unmeasured
 keypoint is reported as unmeasured, never filled in.
+
+Given the instrument's own mask (``mask``: its label in the twin, the segmentation's
+``instrument`` class otherwise), only the window's own pixels count. A keypoint between the
+jaws of an open grasper (the FBF's ``Center``) has tissue under it, centimetres behind the
+jaws: the plain window median lifts it onto that tissue. With the mask, a window with fewer
+than ``min_own_fraction`` own pixels (or fewer than ``min_valid``) is NaN — the keypoint is not
+on the instrument's visible surface, so the cloud cannot measure it and the tracker coasts.
 """
 
 from __future__ import annotations
@@ -13,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from perception.scene import FloatArray
+from perception.scene import BoolArray, FloatArray
 
 __all__ = ["LiftingParams", "lift_point", "lift_points"]
 
@@ -35,6 +42,13 @@ class LiftingParams(BaseModel):
         "(rendered depth) has MAD 0 and would otherwise reject sub-millimetre noise",
     )
     min_valid: int = Field(3, ge=1, description="fewest inlier points for a result")
+    min_own_fraction: float = Field(
+        0.25,
+        ge=0.0,
+        le=1.0,
+        description="with an instrument mask: fewest own-mask pixels, as a fraction of the "
+        "window, for a result (a keypoint between open jaws has none)",
+    )
 
     @field_validator("window")
     @classmethod
@@ -44,12 +58,20 @@ class LiftingParams(BaseModel):
         return value
 
 
-def _window_points(cloud: FloatArray, u: int, v: int, half: int) -> FloatArray:
+def _window_points(
+    cloud: FloatArray, u: int, v: int, half: int, mask: BoolArray | None, min_own: float
+) -> FloatArray:
     h, w = cloud.shape[:2]
     top, bottom = max(0, v - half), min(h, v + half + 1)
     left, right = max(0, u - half), min(w, u + half + 1)
     points = cloud[top:bottom, left:right].reshape(-1, 3)
-    return points[np.all(np.isfinite(points), axis=1)]
+    keep = np.all(np.isfinite(points), axis=1)
+    if mask is not None:
+        own = mask[top:bottom, left:right].reshape(-1)
+        if np.count_nonzero(own) < min_own * (2 * half + 1) ** 2:
+            return points[:0]
+        keep &= own
+    return points[keep]
 
 
 def _robust_median(points: FloatArray, params: LiftingParams) -> FloatArray:
@@ -69,20 +91,31 @@ def _robust_median(points: FloatArray, params: LiftingParams) -> FloatArray:
 
 
 def lift_point(
-    uv: npt.ArrayLike, cloud: FloatArray, params: LiftingParams | None = None
+    uv: npt.ArrayLike,
+    cloud: FloatArray,
+    params: LiftingParams | None = None,
+    *,
+    mask: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """The robust 3D position under pixel ``uv = (u, v)``; NaN (3,) when it cannot be measured."""
-    lifted: FloatArray = lift_points(np.asarray(uv, dtype=np.float64).reshape(1, 2), cloud, params)
+    lifted: FloatArray = lift_points(np.asarray(uv, dtype=np.float64).reshape(1, 2), cloud, params,
+                                     mask=mask)
     return np.asarray(lifted[0], dtype=np.float64)
 
 
 def lift_points(
-    points_uv: npt.ArrayLike, cloud: FloatArray, params: LiftingParams | None = None
+    points_uv: npt.ArrayLike,
+    cloud: FloatArray,
+    params: LiftingParams | None = None,
+    *,
+    mask: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """Lift (K, 2) pixel coordinates (u right, v down; NaN = not detected) to (K, 3) metres.
 
+    ``mask``: H×W bool of the instrument's own pixels; when given, only those are measured.
     Rows are NaN for undetected keypoints, points outside the image, a cloud that is not H×W×3,
-    or windows with fewer than ``min_valid`` inliers.
+    a mask of another shape, windows with fewer than ``min_valid`` inliers, or (with a mask)
+    fewer than ``min_own_fraction`` own pixels.
     """
     params = params or LiftingParams()
     uv = np.asarray(points_uv, dtype=np.float64).reshape(-1, 2)
@@ -91,6 +124,11 @@ def lift_points(
     if cloud.ndim != 3 or cloud.shape[2] != 3:
         return out
     h, w = cloud.shape[:2]
+    own: BoolArray | None = None
+    if mask is not None:
+        own = np.asarray(mask, dtype=bool)
+        if own.shape != (h, w):
+            return out
     half = params.window // 2
     for i, (u_f, v_f) in enumerate(uv):
         if not (np.isfinite(u_f) and np.isfinite(v_f)):
@@ -98,5 +136,6 @@ def lift_points(
         u, v = round(u_f), round(v_f)
         if not (0 <= u < w and 0 <= v < h):
             continue
-        out[i] = _robust_median(_window_points(cloud, u, v, half), params)
+        points = _window_points(cloud, u, v, half, own, params.min_own_fraction)
+        out[i] = _robust_median(points, params)
     return out

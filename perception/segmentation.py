@@ -35,6 +35,7 @@ from perception.scene import LABELS, BoolArray, StereoFrame, TissueClass, UInt8A
 
 __all__ = [
     "BUILTIN_WEIGHTS",
+    "INSTRUMENT_CLASS",
     "TISSUE_CLASSES",
     "BuiltinModelInfo",
     "BuiltinPrediction",
@@ -51,6 +52,12 @@ TISSUE_CLASSES: tuple[str, ...] = tuple(c.value for c in TissueClass)
 
 #: The shipped weights of :class:`BuiltinSegmentation` (metadata beside them, ``.json``).
 BUILTIN_WEIGHTS: Path = Path(__file__).resolve().parent / "weights" / "seg_unet.pt"
+
+#: Label-map values of the instruments (perception.scene.LABELS names = Instrument values).
+_INSTRUMENT_LABELS: tuple[str, ...] = ("fbf", "pch")
+
+#: The builtin network's class for all instruments together.
+INSTRUMENT_CLASS = "instrument"
 
 # Confusions a real model makes (the paper: liver vs liver bed is the hard pair).
 _CONFUSABLE: Mapping[str, str] = MappingProxyType(
@@ -72,6 +79,10 @@ class SegmentationResult:
             ground truth (1.0 for a class absent from both).
         stamp, sequence: of the source frame.
         error: why there are no masks, or ``None``.
+        instruments: H×W bool of instrument pixels (all instruments), or ``None`` when the
+            backend does not say; consumers treat them as occluders of the tissue behind.
+        instrument_masks: per instrument value (``"fbf"``, ``"pch"``), where a backend tells
+            the instruments apart (the oracle); empty otherwise.
     """
 
     masks: Mapping[str, BoolArray]
@@ -80,6 +91,8 @@ class SegmentationResult:
     sequence: int
     error: str | None = None
     notes: tuple[str, ...] = field(default=())
+    instruments: BoolArray | None = None
+    instrument_masks: Mapping[str, BoolArray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         frozen = {}
@@ -89,6 +102,16 @@ class SegmentationResult:
             frozen[name] = view
         object.__setattr__(self, "masks", MappingProxyType(frozen))
         object.__setattr__(self, "confidence", MappingProxyType(dict(self.confidence)))
+        if self.instruments is not None:
+            view = np.asarray(self.instruments, dtype=bool).view()
+            view.flags.writeable = False
+            object.__setattr__(self, "instruments", view)
+        per_tool = {}
+        for name, mask in self.instrument_masks.items():
+            view = np.asarray(mask, dtype=bool).view()
+            view.flags.writeable = False
+            per_tool[name] = view
+        object.__setattr__(self, "instrument_masks", MappingProxyType(per_tool))
 
     @property
     def ok(self) -> bool:
@@ -161,8 +184,12 @@ class OracleSegmentation:
             if radius:
                 masks[name] = _morph(masks[name], radius)
         confidence = {name: _iou(masks[name], truth[name]) for name in TISSUE_CLASSES}
+        # Instruments pass through exactly: they are occluders, not the classes under test.
+        per_tool = {name: labels == LABELS[name] for name in _INSTRUMENT_LABELS}
+        instruments = np.logical_or.reduce(list(per_tool.values()))
         return SegmentationResult(
-            masks, confidence, frame.stamp, frame.sequence, notes=tuple(notes)
+            masks, confidence, frame.stamp, frame.sequence, notes=tuple(notes),
+            instruments=instruments, instrument_masks=per_tool,
         )
 
     def _confuse(self, masks: dict[str, BoolArray], pick: np.ndarray) -> str | None:
@@ -291,6 +318,7 @@ class BuiltinSegmentation:
         self._model: Any = None
         self._device: Any = None
         self._tissue_index: dict[str, int] = {}
+        self._instrument_index: int | None = None
 
     @classmethod
     def from_options(cls, options: Mapping[str, Any]) -> BuiltinSegmentation:
@@ -348,6 +376,9 @@ class BuiltinSegmentation:
         self._mean = torch.tensor(info.mean, device=device).view(1, 3, 1, 1)
         self._std = torch.tensor(info.std, device=device).view(1, 3, 1, 1)
         self._tissue_index = {name: info.classes.index(name) for name in TISSUE_CLASSES}
+        self._instrument_index = (
+            info.classes.index(INSTRUMENT_CLASS) if INSTRUMENT_CLASS in info.classes else None
+        )
         self._info, self._device, self._model = info, device, fused
 
     def segment(self, frame: StereoFrame) -> SegmentationResult:
@@ -373,7 +404,10 @@ class BuiltinSegmentation:
                 confidence[name] = float(sums[index] / counts[index])
             else:
                 confidence[name] = float(1.0 - prediction.peak[index])
-        return SegmentationResult(masks, confidence, frame.stamp, frame.sequence)
+        instruments = (None if self._instrument_index is None
+                       else prediction.labels == self._instrument_index)
+        return SegmentationResult(masks, confidence, frame.stamp, frame.sequence,
+                                  instruments=instruments)
 
     def predict(self, image: UInt8Array) -> BuiltinPrediction:
         """Run the network on an H×W×3 uint8 RGB image (no input checks; see :meth:`segment`)."""

@@ -53,7 +53,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
-from perception.boundary import BoundaryParams, BoundaryResult, extract_boundary
+from perception.boundary import BoundaryParams, BoundaryQuality, BoundaryResult, extract_boundary
 from perception.keypoints import KeypointBackend, KeypointDetections, OracleKeypointNoise
 from perception.lifting import LiftingParams, lift_points
 from perception.scene import (
@@ -462,19 +462,28 @@ class PerceptionPipeline:
         segmentation = self._stage("segmentation", errors, self._segment, frame)
         masks: dict[str, BoolArray] = {}
         confidence: dict[str, float] = {}
+        occluders: BoolArray | None = None
+        own_masks: dict[str, BoolArray] = {}
         if segmentation is not None:
             confidence = dict(segmentation.confidence)
             masks = {name: self.rectifier.mask(np.asarray(mask, dtype=bool))
                      for name, mask in segmentation.masks.items()}
+            if segmentation.instruments is not None:
+                occluders = self.rectifier.mask(np.asarray(segmentation.instruments, dtype=bool))
+            own_masks = {name: self.rectifier.mask(np.asarray(mask, dtype=bool))
+                         for name, mask in segmentation.instrument_masks.items()}
+            if occluders is not None:
+                for instrument in Instrument:  # one class for all: each lifts from it
+                    own_masks.setdefault(instrument.value, occluders)
         timings["segmentation"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        boundary = self._stage("boundary", errors, self._boundary, masks, cloud)
+        boundary = self._stage("boundary", errors, self._boundary, masks, occluders, cloud)
         timings["boundary"] = time.perf_counter() - t
 
         t = time.perf_counter()
         detections = self._stage("keypoints", errors, self._detect, frame)
-        pixels, points = self._lift(detections, cloud)
+        pixels, points = self._lift(detections, cloud, own_masks)
         timings["keypoints"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -572,8 +581,8 @@ class PerceptionPipeline:
             return None
         return result
 
-    def _boundary(self, masks: Mapping[str, BoolArray], cloud: FloatArray | None,
-                  errors: list[str]) -> BoundaryResult | None:
+    def _boundary(self, masks: Mapping[str, BoolArray], occluders: BoolArray | None,
+                  cloud: FloatArray | None, errors: list[str]) -> BoundaryResult | None:
         gallbladder = masks.get(TissueClass.GALLBLADDER.value)
         liver = masks.get(TissueClass.LIVER.value)
         if cloud is None or gallbladder is None or liver is None:
@@ -582,10 +591,13 @@ class PerceptionPipeline:
             errors.append(f"boundary: not computed, no {' and no '.join(missing)}")
             return None
         result = extract_boundary(gallbladder, liver, masks.get(TissueClass.LIVER_BED.value),
-                                  cloud, self.boundary_params)
+                                  cloud, self.boundary_params, instruments=occluders)
         if result.error is not None:
             errors.append(f"boundary: {result.error}")
         else:
+            if result.quality is BoundaryQuality.DEGRADED and result.occluded_points:
+                hidden = "; ".join(n for n in result.notes if "occluded" in n)
+                errors.append(f"boundary: degraded, {hidden}")
             weak = "; ".join(result.notes)
             if result.surface_frame is None:
                 errors.append(f"surface frame: not computed ({weak or 'no reason given'})")
@@ -603,8 +615,18 @@ class PerceptionPipeline:
         return result
 
     def _lift(
-        self, detections: KeypointDetections | None, cloud: FloatArray | None
+        self,
+        detections: KeypointDetections | None,
+        cloud: FloatArray | None,
+        own_masks: Mapping[str, BoolArray],
     ) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
+        """Keypoints onto the rectified grid and into 3D, each instrument from its own pixels.
+
+        With an instrument mask (the oracle's per-tool labels, or the builtin network's single
+        instrument class), a keypoint is measured only on that mask, so one between open jaws
+        is NaN instead of the tissue behind them; without segmentation, the plain window
+        median.
+        """
         pixels: dict[str, FloatArray] = {}
         points: dict[str, FloatArray] = {}
         if detections is None:
@@ -615,7 +637,8 @@ class PerceptionPipeline:
             if cloud is None:
                 points[name] = np.full((rectified.shape[0], 3), np.nan)
             else:
-                points[name] = lift_points(rectified, cloud, self.lifting_params)
+                points[name] = lift_points(rectified, cloud, self.lifting_params,
+                                           mask=own_masks.get(name))
         return pixels, points
 
     def _track(

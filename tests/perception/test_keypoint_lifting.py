@@ -79,3 +79,30 @@ def test_window_at_the_image_border_uses_what_is_inside() -> None:
 def test_window_must_be_odd() -> None:
     with pytest.raises(ValueError, match="odd"):
         LiftingParams(window=4)
+
+
+def test_with_the_instrument_mask_a_keypoint_between_open_jaws_is_nan() -> None:
+    """Tissue 20 mm behind two jaws; the keypoint sits in the gap between them."""
+    cloud = _plane(0.11)
+    jaw_cloud = _plane(0.09)
+    own = np.zeros(cloud.shape[:2], dtype=bool)
+    own[20:40, 30:36] = True  # left jaw
+    own[20:40, 44:50] = True  # right jaw
+    cloud[own] = jaw_cloud[own]
+    gap = np.array([40.0, 30.0])
+    plain = lift_point(gap, cloud)
+    assert plain[2] == pytest.approx(0.11)  # the tissue behind: the old, wrong answer
+    assert np.isnan(lift_point(gap, cloud, mask=own)).all()
+    # On a jaw, and at a jaw's edge (half the window is tissue), the jaw's depth.
+    on_jaw = lift_points(np.array([[33.0, 30.0], [36.0, 30.0]]), cloud, mask=own)
+    assert on_jaw[:, 2] == pytest.approx([0.09, 0.09])
+
+
+def test_own_mask_fraction_and_shape() -> None:
+    cloud = _plane(0.1)
+    own = np.zeros(cloud.shape[:2], dtype=bool)
+    own[30, 40:43] = True  # 3 of 25 window pixels: below the 25 % floor
+    assert np.isnan(lift_point((40, 30), cloud, mask=own)).all()
+    own[28:31, 40:43] = True  # 9 of 25
+    assert np.isfinite(lift_point((40, 30), cloud, mask=own)).all()
+    assert np.isnan(lift_point((40, 30), cloud, mask=own[:10])).all()  # wrong shape: NaN

@@ -119,3 +119,18 @@ def test_class_confusion_relabels_a_disc_of_a_confusable_class() -> None:
     assert sum(moved.values()) == sum(gained.values())
     assert sum(moved.values()) <= np.pi * 10**2 * 1.2
     assert min(result.confidence.values()) < 1.0
+
+
+def test_oracle_passes_instruments_through_as_occluders() -> None:
+    labels = np.zeros((40, 50), dtype=np.uint8)
+    labels[5:10, 5:10] = LABELS["fbf"]
+    labels[20:30, 20:25] = LABELS["pch"]
+    labels[30:35, 30:40] = LABELS["gallbladder"]
+    image = np.zeros((40, 50, 3), dtype=np.uint8)
+    frame = StereoFrame(image, image, 0.0, 1, labels=labels)
+    result = OracleSegmentation(OracleNoise(boundary_jitter_px=2, seed=3)).segment(frame)
+    assert result.instruments is not None
+    assert np.array_equal(result.instruments, (labels == 4) | (labels == 5))
+    assert np.array_equal(result.instrument_masks["fbf"], labels == 4)
+    assert np.array_equal(result.instrument_masks["pch"], labels == 5)
+    assert not result.instruments.flags.writeable

@@ -66,6 +66,9 @@ def make_frame(stamp: float, sequence: int) -> StereoFrame:
     labels = np.zeros((HEIGHT, WIDTH), np.uint8)
     labels[SCENE.liver] = LABELS["liver"]
     labels[SCENE.gallbladder] = LABELS["gallbladder"]
+    # The FBF's own pixels under its keypoints (lifting measures only those).
+    for u, v in np.rint(_keypoints(sequence)["fbf"]).astype(int):
+        labels[v - 2 : v + 3, u - 2 : u + 3] = LABELS["fbf"]
     return StereoFrame(image, image, stamp=stamp, sequence=sequence, depth=SCENE.cloud[..., 2],
                        labels=labels, keypoints=_keypoints(sequence))
 

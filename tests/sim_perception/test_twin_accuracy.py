@@ -97,10 +97,13 @@ def test_boundary_lies_on_the_true_interface_where_it_is_attached(
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "the twin's sac rests flat on the liver, so the free contour at the fundus and neck ends "
-    "passes the 5 mm adjacency test as well as the attached edge does: the extracted "
-    "boundary runs on past the interface's ends (mean 0.9-4.0 mm on seeds 0-9, tails up to 22 mm); "
-    "needs a lifted free edge in the twin or an end test in the extractor"))
+    "with the end-corner test the tails round the sac's ends are gone (mean 0.94-4.04 -> "
+    "0.97-1.30 mm on seeds 0-9, coverage 0.99-1.00), but the floor is the flex's 0.8 mm vertex "
+    "radius (median 0.80-0.81 mm) and the twin's precut fundus attachment leaves one released "
+    "grid segment (~7 mm, lying on the liver beside its liver-bed patch) inside the run: "
+    "geometrically it is attached, and liver bed next to the sac means 'attached' elsewhere "
+    "(paper, synthetic scenes), so no principled test removes it; seeds 3, 4 are below 1 mm, "
+    "0 and 7 at 1.00, the others 1.02-1.30 mm"))
 def test_boundary_mean_error_within_1mm(figures: list[SeedFigures]) -> None:
     for f in figures:
         assert f.boundary_mean <= 0.001, f
@@ -257,3 +260,45 @@ def test_pipeline_runs_on_a_bare_twin_camera() -> None:
     assert "segmentation: no backend configured" in scene.errors
     assert scene.cloud is not None
     assert not scene.instruments
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_fbf_tip_with_jaws_open_and_closed(seed: int) -> None:
+    """``Center`` lies between the jaws: open, the tissue behind them is under it.
+
+    Lifted from the FBF's own pixels, it is NaN there (the track coasts, then is lost) and
+    never a tissue depth: a tracked tip is within 2 mm, a confirmed one never 5 mm off.
+    """
+    from perception.scene import TrackState
+
+    backend = create({"cloud": "depth"}, seed)
+    try:
+        _place_tools(backend)
+        twin, service = backend.twin, backend.perception
+        assert isinstance(service, PerceptionService)
+        index = _anchor_index(Instrument.FBF)
+        errors: dict[float, list[float]] = {0.0: [], 0.6: [], 0.1: []}
+        start = twin.clock.now()
+        k = 0
+        for jaw in (0.0, 0.6, 0.1, 0.0):
+            twin.arms["psm2"].jaw.servo_jp(jaw)
+            for _ in range(8):
+                k += 1
+                twin.clock.sleep_until(start + 0.1 * k)
+                scene = service.latest()
+                assert scene is not None
+                estimate = scene.instruments["fbf"]
+                truth = twin.ground_truth.keypoints_3d()["fbf"][index]
+                if estimate.tip is None:
+                    continue
+                error = float(np.linalg.norm(estimate.tip - truth))
+                errors.setdefault(jaw, []).append(error)
+                if estimate.tip_state is TrackState.CONFIRMED:
+                    assert error <= 0.005, (jaw, error)
+                assert error <= 0.002, (jaw, estimate.tip_state, error)
+        print(f"\nseed {seed}: fbf tip errors by jaw angle (mm): " + ", ".join(
+            f"{jaw}: n={len(e)} max={max(e) * 1e3:.2f}" if e else f"{jaw}: n=0"
+            for jaw, e in errors.items()))
+        assert len(errors[0.0]) >= 10  # closed: tracked
+    finally:
+        backend.close()
