@@ -2,7 +2,9 @@
 # Debian packages the project needs: Mesa (EGL/OSMesa) so MuJoCo renders headless on the CPU.
 # Idempotent: packages already present are skipped, and nothing runs when all are there.
 set -euo pipefail
-packages=(libegl1 libgl1 libosmesa6 libglx-mesa0 libgles2)
+packages=(libegl1 libgl1 libosmesa6 libglx-mesa0 libgles2
+  # ESU firmware (firmware/esu) and its emulator harness (firmware/test), for tests/firmware.
+  make gcc libc6-dev pkgconf gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
