@@ -83,6 +83,7 @@ from perception.stereo import (
     rectification_maps,
 )
 from perception.tracking import InstrumentTracker, TrackingParams
+from perception.yolo_onnx import YoloOnnxKeypointsOptions, YoloOnnxSegmentationOptions
 
 __all__ = [
     "KEYPOINT_BACKENDS",
@@ -152,12 +153,16 @@ SEGMENTATION_BACKENDS: Mapping[str, str] = MappingProxyType(
     {
         "oracle": "perception.service:oracle_segmentation",
         "builtin": "perception.segmentation:BuiltinSegmentation",
+        "yolo-onnx": "perception.yolo_onnx:YoloOnnxSegmentation",
     }
 )
 
 #: Keypoint backends by ``type``.
 KEYPOINT_BACKENDS: Mapping[str, str] = MappingProxyType(
-    {"oracle": "perception.keypoints:OracleKeypoints"}
+    {
+        "oracle": "perception.keypoints:OracleKeypoints",
+        "yolo-onnx": "perception.yolo_onnx:YoloOnnxKeypoints",
+    }
 )
 
 
@@ -215,7 +220,9 @@ class SegmentationConfig(_BackendConfig):
 
     _kind = "segmentation"
     _table = SEGMENTATION_BACKENDS
-    _option_models = MappingProxyType({"oracle": OracleNoise})
+    _option_models = MappingProxyType(
+        {"oracle": OracleNoise, "yolo-onnx": YoloOnnxSegmentationOptions}
+    )
 
     def build(self) -> SegmentationBackend:
         backend = _load_backend(self._kind, self._table, self.type, self.options)
@@ -227,7 +234,9 @@ class KeypointConfig(_BackendConfig):
 
     _kind = "keypoint"
     _table = KEYPOINT_BACKENDS
-    _option_models = MappingProxyType({"oracle": OracleKeypointNoise})
+    _option_models = MappingProxyType(
+        {"oracle": OracleKeypointNoise, "yolo-onnx": YoloOnnxKeypointsOptions}
+    )
 
     def build(self) -> KeypointBackend:
         backend = _load_backend(self._kind, self._table, self.type, self.options)
