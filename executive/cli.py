@@ -16,10 +16,15 @@ import sys
 from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from executive import registry
 from executive.registry import RegistryError
+
+if TYPE_CHECKING:
+    from executive.console import EventFeed
+    from executive.session import Session
+    from executive.supervisor import RunState
 
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1
@@ -90,6 +95,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from executive.tree.diagnostics import format_diagnostics
     from executive.tree.loader import TreeLoadError, load_tree
 
+    problem = _check_operator_options(args)
+    if problem:
+        print(f"surgex run: {problem}", file=sys.stderr)
+        return EXIT_INVALID
     try:
         loaded = load_tree(Path(args.tree))
         config = load_run_config(args.config)
@@ -118,9 +127,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if overrides:
         config = RunConfig.model_validate({**config.model_dump(), **overrides})
     out = Path(args.out) if args.out else None
+    feed = None
+    if args.console:
+        from executive.console import EventFeed
+
+        feed = EventFeed()
     try:
         session = Session.create(
-            loaded, config, seed=args.seed, out=out, console=sys.stdout,
+            loaded, config, seed=args.seed, out=out,
+            console=sys.stdout if feed is None else feed,
             confirm_hardware=args.arm_hardware, overwrite=args.overwrite,
         )
     except (ArmingError, RegistryError, ValueError, FileExistsError) as exc:
@@ -132,11 +147,77 @@ def _cmd_run(args: argparse.Namespace) -> int:
     notice = getattr(session.backend, "notice", "")
     if notice:
         print(f"note: {notice}")
-    state = session.run()
+    state = _run_supervised(session, args, feed)
     print(json.dumps(session.summary, indent=2))
     if out is not None:
         print(f"audit log: {out / 'events.jsonl'}")
     return EXIT_OK if state.value == "succeeded" else EXIT_RUN_FAILED
+
+
+def _check_operator_options(args: argparse.Namespace) -> str:
+    """What is wrong with --console / --commands, or "" (checked before a run is created)."""
+    if args.console:
+        try:
+            import textual  # noqa: F401
+        except ImportError:
+            return "--console needs the 'textual' package: pip install textual"
+        if args.commands == "-":
+            return ("--console reads the keyboard from the terminal, so --commands - cannot "
+                    "share stdin with it; give --commands a FIFO (mkfifo) instead")
+    if args.commands not in (None, "-") and not Path(args.commands).exists():
+        return (f"--commands {args.commands}: no such file or FIFO "
+                f"(create one with: mkfifo {args.commands})")
+    return ""
+
+
+def _run_supervised(
+    session: Session, args: argparse.Namespace, feed: EventFeed | None
+) -> RunState:
+    """Run the session with the operator inputs asked for: --commands, --console, or neither.
+
+    The command reader starts when the run does (the supervisor entering ``running``), so a
+    script piped in (``printf 'pause\\nresume\\nabort\\n' | surgex run … --commands -``)
+    acts on the running tree rather than being refused while the run is still idle. Until then
+    its lines wait in the pipe.
+    """
+    from executive.operator_input import (
+        CommandDispatcher,
+        OperatorInput,
+        favour_operator_threads,
+    )
+    from executive.supervisor import CommandSource
+    from executive.supervisor import RunState as State
+
+    def answer(message: str) -> None:
+        print(f"surgex: {message}", file=sys.stderr, flush=True)
+
+    dispatcher = CommandDispatcher(session.supervisor, events=session.recorder,
+                                   reply=answer if feed is None else feed.say)
+    reader = None
+    if args.commands is not None:
+        reader = OperatorInput(dispatcher, args.commands,
+                               source=CommandSource(args.commands_source))
+
+        def start_reading(old: State, new: State, reason: str) -> None:
+            if new is State.RUNNING and not reader.started:
+                reader.start()
+
+        session.supervisor.add_listener(start_reading)
+    # An abort from a reader or a key must not wait 5 ms for the GIL behind a busy tick.
+    attached = reader is not None or feed is not None
+    switch_interval = favour_operator_threads() if attached else None
+    try:
+        if feed is not None:
+            from executive.console import supervise
+
+            return supervise(session, feed, dispatcher)
+        return session.run()
+    finally:
+        dispatcher.close()
+        if reader is not None:
+            reader.stop()
+        if switch_interval is not None:
+            sys.setswitchinterval(switch_interval)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,6 +263,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drive on raw kinematics (the paper's ablation)")
     p.add_argument("--arm-hardware", action="store_true",
                    help="runtime confirmation that real hardware may be driven (§8.13)")
+    p.add_argument("--console", action="store_true",
+                   help="supervise in a terminal UI: space pause/resume, a/Esc abort, c confirm, "
+                        "r reset, q quit after the run")
+    p.add_argument("--commands", metavar="PATH|-",
+                   help="read operator commands, one a line (pause, resume, abort, confirm, "
+                        "reset, start; or the keys' letters), from a FIFO, a file or stdin (-)")
+    p.add_argument("--commands-source", choices=["console", "pedal"], default="console",
+                   help="the source --commands' lines are logged with (default: console)")
     p.set_defaults(func=_cmd_run)
 
     for ep in metadata.entry_points(group="surgex.commands"):
