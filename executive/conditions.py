@@ -16,6 +16,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Generic, TypeVar
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from executive.runtime import Runtime
@@ -98,15 +99,16 @@ class SceneFresh(Condition[SceneFreshParams]):
         if scene is None:
             return ConditionResult(False, "no scene yet")
         age = scene.age(runtime.clock.now())
-        values = {"age_s": age, "boundary_points": int(scene.boundary_points.shape[0])}
+        # Only measured points count: a NaN point is a point perception could not measure.
+        points = int(np.isfinite(scene.boundary_points).all(axis=1).sum())
+        values = {"age_s": age, "boundary_points": points}
         if not math.isfinite(age) or age > self.params.max_age:
             return ConditionResult(False, f"scene {age:.3f} s old > {self.params.max_age} s",
                                    values)
-        if scene.boundary_points.shape[0] < self.params.min_boundary_points:
+        if points < self.params.min_boundary_points:
             return ConditionResult(
                 False,
-                f"{scene.boundary_points.shape[0]} boundary points "
-                f"< {self.params.min_boundary_points}",
+                f"{points} measured boundary points < {self.params.min_boundary_points}",
                 values,
             )
         return ConditionResult(True, values=values)

@@ -55,7 +55,8 @@ def spline_rmse(points: npt.ArrayLike) -> float | None:
     """RMSE of ``points`` (N, 3) about a smoothing cubic spline along their principal axis.
 
     The smoothing is chosen by generalised cross-validation (scipy), so the spline follows the
-    boundary's shape but not the scatter between Scenes. ``None`` for fewer than 8 points.
+    boundary's shape but not the scatter between Scenes. ``None`` for fewer than 8 points or
+    when scipy finds the fit ill-posed.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
@@ -79,7 +80,12 @@ def spline_rmse(points: npt.ArrayLike) -> float | None:
     for axis in range(3):
         # fit on the distinct abscissae; every point, duplicates included, counts in the RMSE
         values = (p[:, axis] - mean[axis]) / span
-        spline = make_smoothing_spline(s[keep], values[keep])
+        try:
+            spline = make_smoothing_spline(s[keep], values[keep])
+        except ValueError:
+            # scipy refuses an ill-posed fit (e.g. all points at one abscissa after merging):
+            # no spline, so no RMSE — never a number made up from a failed fit.
+            return None
         residuals[:, axis] = (values - spline(s)) * span
     return float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
 

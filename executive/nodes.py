@@ -455,6 +455,14 @@ def ancestors(node: Behaviour) -> Iterator[Behaviour]:
         current = current.parent
 
 
+def energy_guard_of(node: Behaviour) -> Guard | None:
+    """The holding energy guard above ``node``, if any (DESIGN §8.7 "inside the branch")."""
+    for ancestor in ancestors(node):
+        if isinstance(ancestor, Guard) and ancestor.energy and ancestor.holding:
+            return ancestor
+    return None
+
+
 def in_energy_zone(node: Behaviour) -> bool:
-    """True while an energy guard above ``node`` holds (DESIGN §8.7 "inside the branch")."""
-    return any(isinstance(a, Guard) and a.energy and a.holding for a in ancestors(node))
+    """True while an energy guard above ``node`` holds."""
+    return energy_guard_of(node) is not None

@@ -34,7 +34,7 @@ from py_trees.common import Status
 from executive.builder import BuiltTree
 from executive.conditions import ConditionResult
 from executive.energy import EnergyRequest, InterlockResult
-from executive.nodes import in_energy_zone
+from executive.nodes import energy_guard_of
 from executive.runtime import Runtime
 from executive.supervisor import CommandSource, RunState, Supervisor
 
@@ -109,8 +109,13 @@ class Runner:
 
     def _interlock_zone(self, request: EnergyRequest) -> InterlockResult:
         node = self.runtime.node(request.requester)
-        inside = node is not None and in_energy_zone(node)
-        return InterlockResult(inside, {"requester": request.requester})
+        guard = energy_guard_of(node) if node is not None else None
+        inside = guard is not None
+        return InterlockResult(inside, {
+            "requester": request.requester,
+            "inside": inside,
+            "guard": getattr(guard, "node_id", None),
+        })
 
     # ------------------------------------------------------------------------------ tick
 

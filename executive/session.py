@@ -179,20 +179,34 @@ class Session:
                    built, metrics, started_at=clock.now())
 
     def run(self) -> RunState:
+        """Run to a terminal state; the audit log always gets its ``run.end``.
+
+        Each closing step is independent: a unit that fails while switching off (a lost ESU
+        link) is a fault of the run, recorded, and the log, the summary and the backend are
+        still closed — the firmware's own watchdog has the energy off by then regardless.
+        """
         try:
-            state = self.runner.run(max_duration=self.config.max_duration)
+            return self.runner.run(max_duration=self.config.max_duration)
         finally:
+            self._close()
+
+    def _close(self) -> None:
+        try:
             self.runtime.energy.close("session end")
-            self.summary = self._summary()
-            self.recorder.event("run.end", **self.summary)
-            if self.out is not None:
-                metrics = self.summary["metrics"]
-                (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-            if self.out is not None:
-                (self.out / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
-            self.recorder.close()
+        except Exception as exc:  # recorded as a fault; closing goes on
+            self.recorder.event("safety.fault", node="session", reason=f"energy close: {exc!r}")
+            self.supervisor.fault(f"energy unit failed while switching off: {exc}")
+        try:
             self.backend.close()
-        return state
+        except Exception as exc:  # a device failing to close is logged, not fatal
+            self.recorder.event("backend.close_error", error=repr(exc))
+        self.summary = self._summary()
+        self.recorder.event("run.end", **self.summary)
+        if self.out is not None:
+            metrics = self.summary["metrics"]
+            (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+            (self.out / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
+        self.recorder.close()
 
     def _summary(self) -> dict[str, Any]:
         stats = self.runtime.energy.stats
