@@ -31,15 +31,47 @@ point by a centimetre from one frame to the next, back and forth. Chasing both l
 hovering between two approach lines (the twin, seed 3). Such a Scene keeps the last accepted
 target; ``max_rejected`` consecutive Scenes without an acceptable one fail the skill (the
 tree's retry lifts the tool off and looks again).
+Targets that the approaching tool corrupts: the grasp point is computed from the gallbladder's
+visible mask, and the forceps covers more of it the closer it comes, so the Scene's grasp point
+drifts with the tool (the twin, seed 3: 9 mm in 5 s, in sub-3 mm steps that the jump test
+lets through) while nothing moves the tissue before the grasp. ``target_mode: latch`` takes
+the target once, as the median of the first ``latch_frames`` new Scenes, and steers to it
+(the tool held meanwhile); ``follow`` (default) re-reads it from every Scene, as above (the
+hook to the boundary start: the tissue is held and pulled, and moves).
+
+Jaws and the tip track (the FBF, docs/perception.md): the FBF's tracked anchor ``Center`` lies
+*between* the jaws, and instrument keypoints are lifted from the instrument's own pixels, so
+with the jaws open (≥ ≈ 0.2 rad) the anchor is not measured: its track coasts, then is lost.
+So a grasp is approached as a surgeon does it: jaws closed down the approach line (the anchor
+is measured, the bias estimate converges), opened a few millimetres above the grasp point, and
+the last millimetres descended with the jaws open. All off by default:
+
+* ``jaw`` — the jaw angle commanded at the start and held during the approach; the tool does
+  not move while the jaw measures more than ``jaw_tolerance`` from what is wanted;
+* ``open_jaw`` / ``open_within`` — once the tip is on the approach line and within
+  ``open_within`` of the goal, the jaw is brought to ``open_jaw`` (tool held until it is
+  there) and held there for the rest of the approach;
+* ``acquire_time`` — at the start, a lost track is waited for (the tool held) this long before
+  it fails the skill: closing the jaws makes the anchor visible again, and a new track needs a
+  few frames to be confirmed;
+* ``blind_travel`` — a lost or coasting track does not fail the skill as long as (1) the arm's
+  bias estimate has converged (it is kept while the track is lost: the correction stays what
+  vision last measured), (2) the *goal* and (3) the tip are within ``blind_travel`` of where
+  the track was last measured in this activation (of the start, if it never was). Beyond that
+  the lost-track failure applies as before. The bias is constant over a few millimetres (as
+  ``retract`` relies on), so a short blind stretch lands where a tracked one would.
+
 FAILURE: no Scene / stale Scene, no target in it, the instrument's tip track lost (vision no
-longer sees the tool, so its correction cannot be trusted), or a goal outside the workspace
-(the driver refuses it: ``TargetRefused``). SUCCESS when the true tip is within ``tolerance``
+longer sees the tool, so its correction cannot be trusted; see above for the bounded
+exception), or a goal outside the workspace (the driver refuses it: ``TargetRefused``).
+SUCCESS when the true tip is within ``tolerance``
 and (``require_converged``) the arm's bias estimate has converged: before that, ``true_pose`` is
 raw kinematics and "arrived" could be off by the whole bias; the tree's timeout bounds the wait.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any, ClassVar, Literal
 
@@ -50,10 +82,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from executive.geometry import Pose
 from executive.skill import Skill
-from executive.tree.units import Duration, Length, Speed
-from perception.scene import Scene
+from executive.tree.units import Angle, Duration, Length, Speed
+from perception.scene import Scene, TrackState
 from skills.boundary_targets import first_target
 from skills.frames import ToolAxis, tool_axis
+from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     SceneCounter,
@@ -92,6 +125,32 @@ class ApproachParams(BaseModel):
         default=10, ge=1,
         description="consecutive Scenes with a jumped target before the skill fails",
     )
+    jaw: Angle | None = Field(
+        default=None,
+        description="jaw angle held during the approach (None: the jaw is left alone)",
+    )
+    jaw_tolerance: Angle = Field(default=math.radians(3.0), gt=0)
+    open_jaw: Angle | None = Field(
+        default=None, description="jaw angle for the last open_within of the approach")
+    open_within: Length = Field(
+        default=0.005, gt=0, le=0.01,
+        description="on the approach line this close to the goal, the jaw goes to open_jaw",
+    )
+    target_mode: Literal["follow", "latch"] = Field(
+        default="follow",
+        description="follow: re-read the target from every Scene; latch: take it once "
+                    "(median of the first latch_frames Scenes)",
+    )
+    latch_frames: int = Field(default=3, ge=1, le=20)
+    acquire_time: Duration = Field(
+        default=0.0, ge=0, le=5.0,
+        description="at the start, how long a lost tip track is waited for, tool held",
+    )
+    blind_travel: Length = Field(
+        default=0.0, ge=0, le=0.01,
+        description="with a converged bias, how far the tip may go from where its track was "
+                    "last measured while the track is lost (0: a lost track fails at once)",
+    )
 
 
 def scene_target(scene: Scene, target: str) -> FloatArray | None:
@@ -102,6 +161,12 @@ def scene_target(scene: Scene, target: str) -> FloatArray | None:
             return None
         return np.asarray(point, dtype=np.float64)
     return first_target(scene.boundary_points)
+
+
+def _measured(scene: Scene, instrument: str) -> bool:
+    """Whether the Scene *measured* the instrument's tip (a confirmed track, not a coast)."""
+    estimate = scene.instruments.get(instrument)
+    return estimate is not None and estimate.tip_state is TrackState.CONFIRMED
 
 
 def waypoint_on_line(
@@ -140,34 +205,81 @@ class Approach(Skill[ApproachParams]):
         self._target: FloatArray | None = None
         self._rejected = 0
         self._scenes = SceneCounter()
+        self._began = self.runtime.active_time()
+        self._last_tracked: FloatArray = arm.true_pose().position
+        self._tracked_once = False
+        #: Ticks this activation moved on the converged bias while the track was lost.
+        self.blind_ticks = 0
+        self._opened = False
+        self._latching: list[FloatArray] = []
+        self._latched: FloatArray | None = None
+        self._latch_scenes = SceneCounter()
+        if self.params.jaw is not None:
+            arm.jaw_servo(self.params.jaw)
 
     def on_tick(self) -> Status:
         scene = self.scene
         problem = scene_problem(scene, self.now(), self.params.max_scene_age)
         if problem is not None or scene is None:
             return self.fail(f"cannot approach: {problem}")
-        if self.params.require_track:
-            lost = track_problem(scene, self._instrument)
-            if lost is not None:
-                return self.fail(f"lost track: {lost}")
-        target = scene_target(scene, self.params.target)
+        arm = self.arm(self.params.arm)
+        wanted = self.params.open_jaw if self._opened else self.params.jaw
+        if wanted is not None:
+            reading = read_jaw(arm)
+            stale = jaw_age_problem(reading, self.now(), arm.limits.max_kinematic_age)
+            if stale is not None:
+                return self.fail(f"cannot check the jaw: {stale}")
+            if abs(reading.angle - wanted) > self.params.jaw_tolerance:
+                arm.jaw_servo(wanted)
+                arm.hold()
+                return Status.RUNNING
+        lost = track_problem(scene, self._instrument) if self.params.require_track else None
+        if lost is None and _measured(scene, self._instrument):
+            self._last_tracked = arm.true_pose().position
+            self._tracked_once = True
+        elif (lost is not None and not self._tracked_once
+              and self.runtime.active_time() - self._began < self.params.acquire_time):
+            arm.hold()  # waiting for the track to be (re)acquired
+            return Status.RUNNING
+        target: FloatArray | None = self._latched
         if target is None:
-            why = "; ".join(scene.errors) or "not in the Scene"
-            return self.fail(f"no target: {self.params.target} ({why})")
-        target = self._accepted(scene, target)
+            seen = scene_target(scene, self.params.target)
+            if seen is None:
+                why = "; ".join(scene.errors) or "not in the Scene"
+                return self.fail(f"no target: {self.params.target} ({why})")
+            if self.params.target_mode == "latch":
+                if self._latch_scenes.is_new(scene):
+                    self._latching.append(seen)
+                if len(self._latching) < self.params.latch_frames:
+                    arm.hold()
+                    return Status.RUNNING
+                self._latched = np.asarray(np.median(np.stack(self._latching), axis=0))
+                target = self._latched
+            else:
+                target = self._accepted(scene, seen)
         if target is None:
             return self.fail(
                 f"target unstable: {self.params.target} jumped more than "
                 f"{self.params.max_target_jump * 1e3:.1f} mm in {self._rejected} consecutive "
                 "Scenes (occluded or split mask?)")
         goal = target + self._direction * self.params.offset
-        arm = self.arm(self.params.arm)
         arm.driver.check_target(Pose(goal, self._rotation))  # refuse at once, not on arrival
         tip = arm.true_pose().position
+        if lost is not None:
+            blind = self._blind_problem(arm, tip, goal)
+            if blind is not None:
+                return self.fail(f"lost track: {lost}{blind}")
+            self.blind_ticks += 1
         error = float(np.linalg.norm(tip - goal))
+        waypoint = waypoint_on_line(tip, goal, self._direction, self.params.line_tolerance)
+        if (self.params.open_jaw is not None and not self._opened
+                and bool(np.array_equal(waypoint, goal)) and error <= self.params.open_within):
+            self._opened = True  # on the line, close enough: open the jaws, then go on
+            arm.jaw_servo(self.params.open_jaw)
+            arm.hold()
+            return Status.RUNNING
         if error <= self.params.tolerance and self._correction_settled(arm):
             return self.succeed(f"at {self.params.target} within {error * 1e3:.2f} mm")
-        waypoint = waypoint_on_line(tip, goal, self._direction, self.params.line_tolerance)
         arm.servo_to(Pose(waypoint, self._rotation), max_speed=self.params.speed)
         return Status.RUNNING
 
@@ -182,6 +294,23 @@ class Approach(Skill[ApproachParams]):
         if self._scenes.is_new(scene):
             self._rejected += 1
         return None if self._rejected >= self.params.max_rejected else last
+
+    def _blind_problem(self, arm: Any, tip: FloatArray, goal: FloatArray) -> str | None:
+        """Why the tool may not go on without its track (``""``: no blind travel allowed), or
+        ``None`` when it may: a converged bias, goal and tip within ``blind_travel`` of where
+        the track was last measured."""
+        limit = self.params.blind_travel
+        if limit <= 0:
+            return ""
+        correction = arm.correction
+        if correction is not None and not correction.state.converged:
+            return "; the bias estimate has not converged, so no blind travel"
+        for what, point in (("goal", goal), ("tip", tip)):
+            away = float(np.linalg.norm(point - self._last_tracked))
+            if away > limit:
+                return (f"; the {what} is {away * 1e3:.1f} mm from where the track was last "
+                        f"measured > blind_travel {limit * 1e3:.1f} mm")
+        return None
 
     def _correction_settled(self, arm: Any) -> bool:
         """Whether ``true_pose`` can be trusted for arrival: no correction in this run, a

@@ -12,7 +12,13 @@ deviation of the boundary is below 0.5 mm". Here:
   ``boundary_deviation`` is below ``max_deviation`` for ``settle_frames`` consecutive new
   Scenes; a new Scene at or above it takes the next step;
 * a deviation above ``outlier`` (3 mm, as in the authors' code) is a perception outlier: no
-  step is taken for it, and it breaks the run of good frames;
+  step is taken for it, and it breaks the run of good frames; with ``outlier_jump`` set, a
+  deviation further than that from the median of the last ``outlier_window`` deviations seen
+  (the current one included; nothing is decided before three are seen) is an outlier too.
+  The absolute test alone stalls the pull for good on a bow larger than ``outlier`` (the
+  twin draws bows up to 5 mm; seed 3 reads 3.0–3.4 mm before the pull: every Scene was an
+  "outlier" and not one step was taken), so a tree for such anatomy sets ``outlier`` above
+  any real bow and catches spikes by the jump;
 * FAILURE when the next step would exceed ``max_total`` (DESIGN §8.6: the pull is capped),
   when the grasp is lost or the tissue tears (the same observable: the jaw closes fully with no
   effort, :func:`skills.jaw.grasp_lost`), when the boundary is missing from
@@ -25,6 +31,7 @@ Each failure says how far it pulled and the deviations it saw.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -50,6 +57,10 @@ class PullUntilLinearParams(BaseModel):
     max_total: Length = Field(default=0.015, gt=0, le=0.04, description="cap on the pull")
     settle_frames: int = Field(default=3, ge=1, le=30)
     outlier: Length = Field(default=0.003, gt=0, description="deviations above: skipped")
+    outlier_jump: Length | None = Field(
+        default=None, gt=0,
+        description="deviations this far from the recent median: skipped (None: off)")
+    outlier_window: int = Field(default=5, ge=3, le=30)
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
     tolerance: Length = Field(default=0.0003, gt=0, description="a step counts as reached")
     boundary_lost_frames: int = Field(default=3, ge=1)
@@ -80,6 +91,7 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         self._missing = 0
         self._outliers = 0
         self._deviations: list[float] = []
+        self._recent: deque[float] = deque(maxlen=self.params.outlier_window)
 
     def on_tick(self) -> Status:
         arm = self.arm(self.params.arm)
@@ -112,7 +124,13 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
                                  f"{self._summary()}")
             return Status.RUNNING
         self._missing = 0
-        if deviation > self.params.outlier:
+        self._recent.append(deviation)
+        jump = self.params.outlier_jump
+        if jump is not None and len(self._recent) < 3:
+            return Status.RUNNING  # no median of one or two: a first Scene may be the spike
+        if deviation > self.params.outlier or (
+            jump is not None and abs(deviation - float(np.median(self._recent))) > jump
+        ):
             self._outliers += 1
             self._good = 0
             return Status.RUNNING  # a perception outlier: no step for it

@@ -49,7 +49,8 @@ root:
                     child:
                       skill: pull_until_linear
                       name: retension
-                      params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm}
+                      params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm,
+                               outlier: 6 mm, outlier_jump: 1.5 mm}
 
           - timeout:
               duration: 20 s

@@ -10,7 +10,11 @@ version: 1
 description: Align the FBF to the surface, grasp the gallbladder (3 attempts), pull it straight.
 
 blackboard:
-  grasp_depth: 1 mm          # how far past the Scene's grasp point the jaws go, along -x
+  # How far past the Scene's grasp point the jaws go, along -x. 0 mm, not 1 mm: the FBF's
+  # tracked Center is lifted from the jaw surface, 1.3-1.6 mm nearer the camera than the true
+  # Center, so the corrected tip already lands that much deeper (seed 4: 1 mm put the jaws
+  # 2.9 mm under the nearest vertex, outside the 2.5 mm grasp box: "nothing held", 3 times).
+  grasp_depth: 0 mm
   approach_speed: 5 mm/s
   pull_step: 1 mm
 
@@ -58,7 +62,9 @@ root:
                         child:
                           skill: retract
                           name: lift_forceps
-                          params: {arm: psm2, distance: 5 mm, along: "+x", speed: 5 mm/s}
+                          # clear of the sac: a missed bite leaves the closed jaws inside it,
+                          # where the Center anchor is hidden, so 5 mm was not enough (seed 4)
+                          params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
                     - timeout:
                         duration: 3 s
                         child:
@@ -69,18 +75,31 @@ root:
                 sequence:
                   name: approach_and_grasp
                   children:
+                    # The FBF's tracked anchor (Center) lies between the jaws: it is measured
+                    # only with the jaws (nearly) closed. So the forceps comes down the approach
+                    # line with the jaws closed (tracked; the bias estimate converges), opens
+                    # them 5 mm short of the goal and descends the rest on the converged bias
+                    # (blind_travel bounds it). The grasp point is latched at the start: the
+                    # approaching forceps covers the gallbladder and drags the Scene's grasp
+                    # point with it, while nothing moves the tissue before the grasp.
                     - timeout:
-                        duration: 20 s
+                        duration: 30 s
                         child:
                           skill: approach
                           name: approach_grasp_point
                           params:
                             arm: psm2
                             target: grasp_point
+                            target_mode: latch
                             along: "-x"
                             offset: $grasp_depth
                             speed: $approach_speed
                             tolerance: 0.5 mm
+                            jaw: 0 deg
+                            acquire_time: 2 s
+                            open_jaw: 60 deg
+                            open_within: 5 mm
+                            blind_travel: 8 mm
                     - timeout:
                         duration: 5 s
                         child:
@@ -100,4 +119,8 @@ root:
                   step: $pull_step
                   max_total: 15 mm
                   settle_frames: 3
-                  outlier: 3 mm
+                  # The twin's bows reach 5 mm (seed 3 reads 3.0-3.4 mm before the pull): an
+                  # absolute 3 mm outlier test took no step at all. Above any real bow, and
+                  # perception spikes caught as jumps from the recent median instead.
+                  outlier: 6 mm
+                  outlier_jump: 1.5 mm

@@ -94,7 +94,7 @@ def test_approach_fails_on_a_workspace_breach_before_moving() -> None:
     assert rig.state is RunState.FAILED
     assert "TargetRefused" in end_of(rig)["detail"]
     assert "outside the workspace" in end_of(rig)["detail"]
-    assert not rig.arms["psm2"].servo_goals
+    assert {c.kind for c in rig.arms["psm2"].commands} <= {"hold"}  # nothing moved
 
 
 def test_approach_fails_on_a_stale_scene() -> None:
@@ -160,3 +160,159 @@ def test_approach_follows_a_target_that_moves_slowly() -> None:
     rig = run(rig_with(one_skill_tree("approach", GRASP), LiveScenes(build)))  # type: ignore[arg-type]
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     assert camera_tip(rig, "psm2")[0] - grasp_point()[0] > 0.002
+
+
+# --- jaws and the FBF's tip track (twin, seed 3) ---------------------------------------------
+# Bug: the FBF's tracked anchor (Center) lies between the jaws, and perception lifts it from the
+# instrument's own pixels, so with the jaws open (the twin starts them at 40°, the retry's
+# recovery opens them to 60°) the anchor is not measured and the tip track is lost: every
+# approach failed "lost track: fbf tip track lost". The grasp is now approached with the jaws
+# closed, the jaws open on the approach line a few millimetres short of the goal, and the rest
+# is descended on the converged bias estimate, bounded by ``blind_travel``.
+
+OPEN = 1.0  # rad: the anchor is hidden above ~0.2 rad
+
+
+class JawHidesAnchor(LiveScenes):
+    """The rig's Scenes, without the FBF whenever its jaws are open (as in the twin)."""
+
+    def __call__(self, now: float) -> object:  # type: ignore[override]
+        scene = super().__call__(now)
+        if self.rig is not None and self.rig.arms["psm2"].jaw.angle > 0.2:
+            instruments = {k: v for k, v in scene.instruments.items() if k != "fbf"}
+            scene = dataclasses.replace(scene, instruments=instruments)
+        return scene
+
+
+CLOSED_THEN_OPEN = {**GRASP, "jaw": 0.0, "open_jaw": OPEN, "open_within": "5 mm",
+                    "blind_travel": "8 mm", "acquire_time": "1 s"}
+
+
+def _open_jaws_first(rig: object) -> object:
+    rig.arms["psm2"].jaw.servo_jp(OPEN)  # type: ignore[attr-defined]
+    return rig
+
+
+def _jaw_when_tip_moved(rig: object) -> list[float]:
+    return [c.angle for c in rig.arms["psm2"].jaw.commands]  # type: ignore[attr-defined]
+
+
+def test_approach_closes_the_jaws_waits_for_the_track_opens_near_the_goal_and_lands() -> None:
+    rig = rig_with(one_skill_tree("approach", CLOSED_THEN_OPEN), JawHidesAnchor(), bias=BIAS)
+    _open_jaws_first(rig)
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008  # not off by bias
+    assert rig.arms["psm2"].jaw.angle == OPEN
+    assert set(_jaw_when_tip_moved(rig)) == {OPEN, 0.0}
+    assert rig.runtime.visual["psm2"].state.converged
+
+
+def test_the_jaws_open_only_on_the_approach_line_within_open_within() -> None:
+    rig = rig_with(one_skill_tree("approach", CLOSED_THEN_OPEN), JawHidesAnchor(), bias=BIAS)
+    opened_at: list[float] = []
+    rig.start()
+
+    def opened(r: object) -> bool:
+        if not opened_at and rig.arms["psm2"].jaw.angle > 0.2:
+            opened_at.append(float(np.linalg.norm(camera_tip(rig, "psm2") - grasp_point())))
+        return bool(rig.state.terminal)
+
+    rig.tick_until(opened, max_ticks=1500)
+    assert rig.state is RunState.SUCCEEDED
+    assert opened_at
+    assert 0.004 < opened_at[0] <= 0.0055
+
+
+def test_a_lost_track_still_fails_at_once_without_blind_travel() -> None:
+    params = {**CLOSED_THEN_OPEN, "blind_travel": 0.0}
+    rig = run(rig_with(one_skill_tree("approach", params), JawHidesAnchor(), bias=BIAS))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"] == "lost track: fbf is not tracked in the Scene"
+    assert rig.arms["psm2"].jaw.angle == OPEN
+
+
+def test_blind_travel_is_bounded_by_the_goal_distance() -> None:
+    params = {**CLOSED_THEN_OPEN, "blind_travel": "3 mm"}
+    rig = run(rig_with(one_skill_tree("approach", params), JawHidesAnchor(), bias=BIAS))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("lost track: fbf is not tracked in the Scene; the goal is ")
+    assert "blind_travel 3.0 mm" in detail
+
+
+def test_blind_travel_needs_a_converged_bias() -> None:
+    # Jaws open from the start: the anchor was never measured, the bias never converged.
+    params = {**GRASP, "jaw": OPEN, "blind_travel": "8 mm"}
+    rig = rig_with(one_skill_tree("approach", params), JawHidesAnchor(), bias=BIAS)
+    _open_jaws_first(rig)
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"] == ("lost track: fbf is not tracked in the Scene; the bias "
+                                     "estimate has not converged, so no blind travel")
+    assert {c.kind for c in rig.arms["psm2"].commands} <= {"hold"}  # nothing moved
+
+
+def test_acquire_time_bounds_the_wait_for_the_track() -> None:
+    rig = rig_with(one_skill_tree("approach", {**GRASP, "acquire_time": "0.5 s"}),
+                   LiveScenes(tips=False))
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("lost track: fbf")
+    assert {c.kind for c in rig.arms["psm2"].commands} <= {"hold"}  # held while it waited
+
+
+def test_without_acquire_time_closing_jaws_do_not_save_a_lost_track() -> None:
+    params = {**CLOSED_THEN_OPEN, "acquire_time": 0.0}
+    rig = rig_with(one_skill_tree("approach", params), JawHidesAnchor(), bias=BIAS)
+    _open_jaws_first(rig)
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("lost track: fbf")
+
+
+# Bug (twin, seed 3): the approaching forceps covers more and more of the gallbladder, and the
+# Scene's grasp point (from the visible mask) drifted 9 mm with it in sub-3 mm steps, until
+# the approach gave up "target unstable". Nothing moves the tissue before the grasp: latch.
+
+def _drifting(rate: float) -> LiveScenes:
+    def build(t: float, rig: object) -> object:
+        scene = make_scene(t, shape="curved", latency=LATENCY)
+        return dataclasses.replace(scene, grasp_point=grasp_point() + [rate * t, 0.0, 0.0])
+
+    return LiveScenes(build)  # type: ignore[arg-type]
+
+
+def test_a_latched_target_is_not_dragged_along_by_a_drifting_grasp_point() -> None:
+    params = {**GRASP, "target_mode": "latch", "latch_frames": 3}
+    rig = run(rig_with(one_skill_tree("approach", params), _drifting(0.002)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    # the median of the Scenes at 0, 0.08 and 0.18 s: 0.16 mm along x, not the drift's mm
+    assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008
+
+
+def test_a_latching_approach_holds_until_it_has_its_frames() -> None:
+    params = {**GRASP, "target_mode": "latch", "latch_frames": 5}
+    rig = rig_with(one_skill_tree("approach", params))
+    rig.start()
+    rig.tick_until(lambda r: len(r.arms["psm2"].commands) >= 3, max_ticks=50)
+    assert {c.kind for c in rig.arms["psm2"].commands[:3]} == {"hold"}
+
+
+def test_blind_travel_is_measured_from_the_true_tip_when_the_track_is_lost_from_the_start() -> None:
+    # Bug (twin, seed 4): with the track lost from the first tick, the blind-travel origin was
+    # the *kinematic* start, off by the whole bias from the true tip and goal it is compared with.
+    import json
+
+    def leaf(name: str, skill: str, params: dict[str, object]) -> dict[str, object]:
+        return {"timeout": {"duration": "20 s", "child": {
+            "skill": skill, "name": name, "params": params}}}
+
+    tree = json.dumps({"name": "t", "version": 1, "root": {"sequence": {"name": "s", "children": [
+        leaf("above", "approach", {**GRASP, "offset": "-5 mm", "jaw": 0.0}),
+        leaf("open", "release", {"arm": "psm2", "open_angle": OPEN}),
+        leaf("under_test", "approach", {**GRASP, "jaw": OPEN, "blind_travel": "5.3 mm"}),
+    ]}}})
+    rig = run(rig_with(tree, JawHidesAnchor(), bias=BIAS))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008

@@ -138,3 +138,34 @@ def test_preempted_runs_its_safe_stop() -> None:
     assert end_of(rig)["reason"] == "preempted"
     assert safe_stops(rig)[0]["arms"] == ["psm2"]
     assert rig.arms["psm2"].commands[-1].kind == "hold"
+
+
+# Bug (twin, seed 3): the bow read 3.0-3.4 mm before the pull, above the absolute 3 mm outlier
+# test, so every Scene was skipped as an outlier, no step was ever taken and the pull timed out.
+JUMP = {**PULL, "outlier": "6 mm", "outlier_jump": "1.5 mm", "max_total": "15 mm"}
+
+
+def test_a_bow_larger_than_the_authors_outlier_is_pulled_with_the_jump_test() -> None:
+    def big_bow(pulled: float) -> float:
+        return 0.0035 - 0.35 * pulled  # 3.5 mm, straight after 10 mm
+
+    rig = run(holding(one_skill_tree("pull_until_linear", JUMP), LiveScenes(tissue(big_bow))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert START_Z - camera_tip(rig, "psm2")[2] > 0.008
+    assert "0 outliers skipped" in end_of(rig)["detail"]
+
+
+def test_the_jump_test_still_skips_a_spike() -> None:
+    def spiky(t: float, rig: Rig | None) -> Scene:
+        frame = round(t * 10)
+        dev = 0.0045 if frame % 4 == 0 else 0.0002  # one spike in four Scenes
+        return make_scene(t, shape="curved", sagitta=dev / PER_SAGITTA, latency=LATENCY)
+
+    rig = holding(one_skill_tree("pull_until_linear", {**JUMP, "settle_frames": 5}),
+                  LiveScenes(spiky)).start()
+    rig.tick(60)
+    assert rig.state is RunState.RUNNING  # spikes break every run of five good frames ...
+    assert not rig.arms["psm2"].servo_goals  # ... and take no step
+    two = run(holding(one_skill_tree("pull_until_linear", {**JUMP, "settle_frames": 2}),
+                      LiveScenes(spiky)))
+    assert two.state is RunState.SUCCEEDED
