@@ -663,6 +663,7 @@ class EnergyController:
         self._log(
             "energy.on", requester=request.requester, mode=request.mode,
             reason="all interlocks hold", values=evaluation.values,
+            interlocks={name: name not in evaluation.failed for name in evaluation.values},
         )
         try:
             self._unit.on(request.mode)

@@ -31,11 +31,17 @@ class MemorySink:
     def __init__(self, clock: Callable[[], float] | None = None) -> None:
         self.events: list[dict[str, Any]] = []
         self._clock = clock
+        self._context: dict[str, Any] = {}
         self._lock = threading.Lock()
+
+    def set_context(self, **fields: Any) -> None:
+        """Fields added to every later record (the runner sets ``tick``)."""
+        with self._lock:
+            self._context.update(fields)
 
     def event(self, event: str, **fields: Any) -> None:
         with self._lock:
-            record = {"event": event, **fields}
+            record = {"event": event, **self._context, **fields}
             if self._clock is not None:
                 record.setdefault("t", self._clock())
             self.events.append(record)

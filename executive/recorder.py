@@ -190,6 +190,7 @@ class Recorder:
     ) -> None:
         self._clock = clock
         self._console_filter = console_filter
+        self._context: dict[str, Any] = {}
         self._lock = threading.Lock()
         self._seq = 0
         self._closed = False
@@ -220,6 +221,14 @@ class Recorder:
     def closed(self) -> bool:
         return self._closed
 
+    def set_context(self, **fields: Any) -> None:
+        """Fields added to every later record (the runner sets ``tick``), until changed."""
+        clash = RESERVED_KEYS.intersection(fields)
+        if clash:
+            raise ValueError(f"fields {sorted(clash)} are reserved by the recorder")
+        with self._lock:
+            self._context.update(fields)
+
     @property
     def events(self) -> list[dict[str, Any]]:
         """Copies of the records written so far (only with ``keep_in_memory=True``)."""
@@ -246,6 +255,7 @@ class Recorder:
                 "t": self._clock.now(),
                 "wall": dt.datetime.now(dt.timezone.utc).isoformat(),
                 "seq": self._seq,
+                **self._context,
                 **fields,
             }
             self._seq += 1

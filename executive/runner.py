@@ -126,6 +126,11 @@ class Runner:
     def tick_once(self) -> RunState:
         self.setup()
         runtime, supervisor = self.runtime, self.supervisor
+        # Every record of this tick carries its index, so "within the same tick" is provable
+        # from the audit log alone; records from other threads carry the tick in progress.
+        set_context = getattr(runtime.events, "set_context", None)
+        if set_context is not None:
+            set_context(tick=self.stats.ticks)
         started = time.perf_counter()
         try:
             runtime.refresh_scene()

@@ -112,6 +112,7 @@ class Session:
             for path in previous:
                 path.unlink()
         recorder = Recorder(out, clock, console=console, console_filter=console_worthy)
+        recorder.set_context(tick=None)  # records before the first tick say so
         missing = sorted(set(config.arms) - set(backend.arms))
         if missing:
             raise ValueError(f"config names arms the backend lacks: {', '.join(missing)}")

@@ -9,16 +9,12 @@ from __future__ import annotations
 
 from typing import Any
 
-import pytest
-
 from executive.invariants import check_energy_interlocks
 from tests.faults.conftest import energy_guards
 
 Log = list[dict[str, Any]]
 
 
-@pytest.mark.xfail(strict=True, reason="energy.on lacks `interlocks` (name -> held); "
-                   "EnergyController._switch_on_locked should log it beside `values`")
 def test_every_grant_logs_each_interlock_verdict(clean_log: Log) -> None:
     grants = [e for e in clean_log if e["event"] == "energy.on"]
     assert grants
@@ -34,14 +30,11 @@ def test_the_energy_guard_interlock_logs_its_verdict_and_guard(clean_log: Log) -
         assert zone["guard"] in energy_guards(clean_log)
 
 
-@pytest.mark.xfail(strict=True, reason="records carry no tick index; the Recorder (or the "
-                   "runner, per tick) should add `tick` so 'the same tick' is proven")
 def test_every_record_carries_the_runner_tick(clean_log: Log) -> None:
     assert all("tick" in e for e in clean_log)
 
 
-def test_the_interlock_check_names_exactly_the_missing_evidence(clean_log: Log) -> None:
+def test_the_interlock_check_finds_all_the_evidence_it_needs(clean_log: Log) -> None:
     result = check_energy_interlocks(clean_log, period=0.1, energy_guards=energy_guards(clean_log))
     assert result.ok
-    assert {m.split(" ")[0] for m in result.missing_evidence} == {
-        "tick", "energy.on.interlocks"}
+    assert not result.missing_evidence
