@@ -161,6 +161,7 @@ SEGMENTATION_BACKENDS: Mapping[str, str] = MappingProxyType(
 KEYPOINT_BACKENDS: Mapping[str, str] = MappingProxyType(
     {
         "oracle": "perception.keypoints:OracleKeypoints",
+        "builtin": "perception.keypoints_builtin:BuiltinKeypoints",
         "yolo-onnx": "perception.yolo_onnx:YoloOnnxKeypoints",
     }
 )

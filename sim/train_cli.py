@@ -277,4 +277,7 @@ def register_cli(subparsers: Any) -> argparse.ArgumentParser:
     seg.add_argument("--max-minutes", type=float, default=None, help="training time limit")
     seg.add_argument("--max-steps", type=int, default=None, help="optimiser step limit")
     seg.set_defaults(func=_train_seg)
+    from sim.train_kpt_cli import register_kpt  # the keypoint network's own subcommand
+
+    register_kpt(commands)
     return parser  # type: ignore[no-any-return]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
 import sys
 import threading
 
@@ -417,7 +418,7 @@ def test_config_parses_units_and_names_unknown_backends() -> None:
     np.testing.assert_allclose(config.anchor_offset("fbf"), [0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="did you mean 'oracle'"):
         PerceptionConfig.model_validate({"segmentation": {"type": "oracel"}})
-    with pytest.raises(ValueError, match="known: oracle"):
+    with pytest.raises(ValueError, match="known: builtin, oracle, yolo-onnx"):
         KeypointConfig(type="yolo")
     with pytest.raises(ValueError, match="not a duration"):
         PerceptionConfig.model_validate({"period": "3 mm"})
@@ -429,7 +430,15 @@ def test_config_parses_units_and_names_unknown_backends() -> None:
     built = PerceptionPipeline.from_config(config, CALIBRATION)
     assert isinstance(built.segmentation, OracleSegmentation)
     assert built.segmentation.noise.boundary_jitter_px == 2
-    assert "torch" not in sys.modules  # the oracle path never imports a model framework
+    # the oracle path never imports a model framework (checked in a fresh interpreter, since
+    # other tests in this process may have loaded torch for the learned backends)
+    code = ("import sys\nfrom perception.service import PerceptionConfig\n"
+            "config = PerceptionConfig()\n"
+            "config.segmentation.build(); config.keypoints.build()\n"
+            "print('torch' in sys.modules)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            check=True)
+    assert result.stdout.strip() == "False"
 
 
 def test_keypoint_detections_validate_shapes() -> None:

@@ -38,8 +38,8 @@ def test_eval_commands_write_scores(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "keypoints pch" in printed
     assert "segm      liver_bed" in printed
     assert _run(["eval", "kpt", "--coco", str(kpt), "--images", str(images),
-                 "--backend", "builtin"]) == 2
-    assert "unknown keypoint backend 'builtin'" in capsys.readouterr().err
+                 "--backend", "nonesuch"]) == 2
+    assert "unknown keypoint backend 'nonesuch'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _parser().parse_args(["eval", "seg", "--images", "x"])  # --coco is required
 
