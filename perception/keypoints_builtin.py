@@ -169,33 +169,19 @@ class BuiltinKeypoints:
         """Import torch, read the metadata and the weights, fold batch norm; once."""
         if self._model is not None:
             return
-        import torch
-
         from perception.models.heatmap import KeypointHeatmapNet
-        from perception.models.unet import fuse_batchnorm
+        from perception.models.loading import (
+            load_for_inference,
+            metadata_path,
+            normaliser,
+            pick_device,
+        )
 
-        meta_path = self.weights.with_suffix(".json")
-        if not self.weights.is_file():
-            raise FileNotFoundError(f"keypoint weights not found: {self.weights}")
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"keypoint metadata not found: {meta_path}")
-        info = BuiltinKeypointInfo.read(meta_path)
-        if self.threads is not None:
-            torch.set_num_threads(self.threads)
-        if self.requested_device is None:
-            device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        else:
-            device = torch.device(self.requested_device)
+        info = BuiltinKeypointInfo.read(metadata_path(self.weights, "keypoint"))
+        device = pick_device(self.requested_device, self.threads)
         model = KeypointHeatmapNet(info.channels, info.base_channels)
-        state = torch.load(self.weights, map_location="cpu", weights_only=True)
-        try:
-            model.load_state_dict(state)
-        except RuntimeError as exc:
-            raise ValueError(f"{self.weights}: weights do not fit the metadata ({exc})") from exc
-        fused = fuse_batchnorm(model).to(device)
-        fused.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self._mean = torch.tensor(info.mean, device=device).view(1, 3, 1, 1)
-        self._std = torch.tensor(info.std, device=device).view(1, 3, 1, 1)
+        fused = load_for_inference(model, self.weights, device)
+        self._mean, self._std = normaliser(info.mean, info.std, device)
         self._info, self._device, self._model = info, device, fused
 
     def heatmaps(self, image: UInt8Array) -> np.ndarray:

@@ -345,36 +345,21 @@ class BuiltinSegmentation:
         """Import torch, read the metadata and the weights, fold batch norm; once."""
         if self._model is not None:
             return
-        import torch
+        from perception.models.loading import (
+            load_for_inference,
+            metadata_path,
+            normaliser,
+            pick_device,
+        )
+        from perception.models.unet import CompactUNet
 
-        from perception.models.unet import CompactUNet, fuse_batchnorm
-
-        meta_path = self.weights.with_suffix(".json")
-        if not self.weights.is_file():
-            raise FileNotFoundError(f"segmentation weights not found: {self.weights}")
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"segmentation metadata not found: {meta_path}")
-        info = BuiltinModelInfo.read(meta_path)
+        info = BuiltinModelInfo.read(metadata_path(self.weights, "segmentation"))
         if self.input_size is not None:
             info = replace(info, input_size=self.input_size)
-        if self.threads is not None:
-            torch.set_num_threads(self.threads)
-        if self.requested_device is None:
-            device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        else:
-            device = torch.device(self.requested_device)
+        device = pick_device(self.requested_device, self.threads)
         model = CompactUNet(len(info.classes), info.base_channels)
-        state = torch.load(self.weights, map_location="cpu", weights_only=True)
-        try:
-            model.load_state_dict(state)
-        except RuntimeError as exc:
-            raise ValueError(f"{self.weights}: weights do not fit the metadata ({exc})") from exc
-        fused = fuse_batchnorm(model).to(device)
-        # channels-last is ≈ 20 % faster on one CPU core; Module.to's typed overloads omit the
-        # memory_format keyword that it accepts.
-        fused.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self._mean = torch.tensor(info.mean, device=device).view(1, 3, 1, 1)
-        self._std = torch.tensor(info.std, device=device).view(1, 3, 1, 1)
+        fused = load_for_inference(model, self.weights, device)
+        self._mean, self._std = normaliser(info.mean, info.std, device)
         self._tissue_index = {name: info.classes.index(name) for name in TISSUE_CLASSES}
         self._instrument_index = (
             info.classes.index(INSTRUMENT_CLASS) if INSTRUMENT_CLASS in info.classes else None
