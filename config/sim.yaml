@@ -5,7 +5,7 @@ anatomy:
   gallbladder_width: {low: "20 mm", high: "35 mm"}
   gallbladder_height: {low: "4 mm", high: "7 mm"}
   boundary_deviation: {low: "1.5 mm", high: "5 mm"}   # interface bow before any pull
-  liver_radius: {low: "140 mm", high: "220 mm"}        # gentle curvature
+  liver_radius: {low: "700 mm", high: "1000 mm"}       # gently curved (an ex vivo lobe on a tray)
   liver_extent: "150 mm"
   grid_length: 11        # flex vertices along the gallbladder
   grid_width: 5          # and across it
@@ -19,7 +19,7 @@ tissue:
   damping: 0.002                  # s (Rayleigh)
   vertex_radius: "0.8 mm"
   friction: 0.3
-  attachment_slack: "10 mm"       # connective links: at most this much slack (tension-only)
+  attachment_slack: "20 mm"       # connective links: at most this much slack (tension-only)
   attachment_length: "3 mm"       # link rest length (longer where the interface bulges more)
   attachment_timeconst: "4 ms"   # a taut link's compliance (MuJoCo solref of its limit)
   attachment_damping_ratio: 1.0

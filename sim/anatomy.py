@@ -156,8 +156,15 @@ def _connective_links(
     if normal[1] < 0:  # outward: the interface is on the gallbladder's +y side
         normal = -normal
     e = (xy - mean) @ normal
-    line = max(float(e.min()), float(e.max()) - t.attachment_slack)
-    taut = np.minimum(e, line)
+    # The liver bed's attachment line is the chord between the interface's ends: the first
+    # vertex still attached (after any precut) and the neck, which the cystic pedicle holds.
+    # A pull away from the liver straightens the edge onto it; the firm neck cannot move, so a
+    # line anywhere else leaves the neck's side of the edge bowed.
+    first = min(config.anatomy.precut_attachments, len(e) - 1)
+    s_along = (xy - mean) @ along
+    frac = (s_along - s_along[first]) / (s_along[-1] - s_along[first])
+    chord = e[first] + frac * (e[-1] - e[first])
+    taut = np.minimum(e, np.maximum(chord, e - t.attachment_slack))
     # A bulging vertex at e lies within the rest length of its anchor at taut + length.
     length = max(t.attachment_length, 0.5 * float((e - taut).max()) * 1.05)
     anchor_xy = xy + np.outer(taut + length - e, normal)

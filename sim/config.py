@@ -56,7 +56,7 @@ class AnatomyConfig(_Model):
     gallbladder_height: LengthRange = LengthRange(low=0.004, high=0.007)
     #: mean deviation of the interface from its best-fit line, before any pull
     boundary_deviation: LengthRange = LengthRange(low=0.0015, high=0.005)
-    liver_radius: LengthRange = LengthRange(low=0.14, high=0.22)  # gentle curvature
+    liver_radius: LengthRange = LengthRange(low=0.7, high=1.0)  # gently curved
     liver_extent: Length = 0.150  # side of the visible liver patch
     grid_length: int = Field(11, ge=5, le=30)  # flex vertices along the gallbladder
     grid_width: int = Field(5, ge=3, le=15)  # flex vertices across it
@@ -78,7 +78,7 @@ class TissueConfig(_Model):
     friction: float = Field(0.3, ge=0)
     #: connective (areolar) tissue: slack, tension-only links from the gallbladder's edge to
     #: the liver bed; at most this much slack (a vertex bulging farther rests on a taut link)
-    attachment_slack: Length = 0.010
+    attachment_slack: Length = 0.020
     #: rest length of a connective link (longer where the interface bulges more)
     attachment_length: Length = 0.003
     #: a taut link's compliance: MuJoCo solref (time constant, damping ratio) of its limit
