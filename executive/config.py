@@ -12,6 +12,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from executive.energy import EnergyLimits
+from executive.monitors import SafetySettings
 from executive.motion import MotionLimits
 from executive.supervisor import Autonomy
 from executive.tree.units import Duration, Frequency, Length
@@ -34,6 +35,12 @@ class ArmConfig(_Strict):
         default=None,
         description="tracked anchor keypoint in the tool frame (default: per tool, "
         "executive.visual.DEFAULT_ANCHOR_OFFSETS)",
+    )
+    keypoint_offsets: dict[str, tuple[Length, Length, Length]] | None = Field(
+        default=None,
+        description="other keypoints rigid in the tool frame, name -> offset, which measure the "
+        "bias while the anchor is hidden (default: per tool, executive.visual."
+        "DEFAULT_KEYPOINT_OFFSETS, unless anchor_offset is set: then none)",
     )
 
 
@@ -58,6 +65,11 @@ class RunConfig(_Strict):
         default=False, description="real hardware needs this and a runtime confirmation (§8.13)"
     )
     energy: EnergyLimits = Field(default_factory=EnergyLimits)
+    safety: SafetySettings = Field(
+        default_factory=SafetySettings,
+        description="the runner monitors Session installs by default (executive.monitors; "
+        "defaults in config/safety.yaml): vision/kinematics consistency, arm health",
+    )
     arms: dict[str, ArmConfig] = Field(
         default_factory=lambda: {"psm1": ArmConfig(tool="pch"), "psm2": ArmConfig(tool="fbf")}
     )

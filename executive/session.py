@@ -25,16 +25,17 @@ from typing import Any, TextIO
 from executive.backend import Backend, create_backend
 from executive.blackboard import Blackboard
 from executive.builder import BuiltTree, build_tree
-from executive.config import RunConfig
+from executive.config import ArmConfig, RunConfig
 from executive.energy import EnergyController
 from executive.metrics import GroundTruthSource, MetricsCollector
+from executive.monitors import default_monitors
 from executive.motion import ArmDriver
 from executive.recorder import Recorder, config_hash
 from executive.runner import Monitor, Runner
 from executive.runtime import Runtime
 from executive.supervisor import Autonomy, RunState, Supervisor
 from executive.tree.loader import LoadedTree, load_tree
-from executive.visual import DEFAULT_ANCHOR_OFFSETS, VisualCorrection
+from executive.visual import DEFAULT_ANCHOR_OFFSETS, DEFAULT_KEYPOINT_OFFSETS, VisualCorrection
 
 #: Per-tick chatter that stays in events.jsonl but would drown the console.
 _CONSOLE_QUIET = frozenset(
@@ -45,6 +46,16 @@ _CONSOLE_QUIET = frozenset(
 def console_worthy(event: str) -> bool:
     """Progress per node and round, energy edges, guard trips, operator commands."""
     return event not in _CONSOLE_QUIET
+
+
+def _keypoint_offsets(arm: ArmConfig) -> dict[str, tuple[float, float, float]]:
+    """The arm's rigid keypoints: configured, else the tool's defaults -- unless the anchor's
+    offset is configured alone (another tool geometry: the defaults would not fit it)."""
+    if arm.keypoint_offsets is not None:
+        return {k: (v[0], v[1], v[2]) for k, v in arm.keypoint_offsets.items()}
+    if arm.anchor_offset is not None:
+        return {}
+    return dict(DEFAULT_KEYPOINT_OFFSETS.get(arm.tool, {}))
 
 
 class ArmingError(RuntimeError):
@@ -145,6 +156,7 @@ class Session:
                 arm_config.instrument or arm_config.tool,
                 arm_config.anchor_offset or DEFAULT_ANCHOR_OFFSETS.get(arm_config.tool,
                                                                        (0.0, 0.0, 0.0)),
+                keypoint_offsets=_keypoint_offsets(arm_config),
                 enabled=config.visual_correction,
             )
             for name, arm_config in config.arms.items()
@@ -157,7 +169,12 @@ class Session:
             events=recorder,
         )
         built = build_tree(loaded)
-        runner = Runner(built, runtime, supervisor, rate_hz=config.rate_hz, monitors=monitors)
+        # The default monitors (DESIGN §7, §8.11; config.safety), then the caller's; a caller's
+        # monitor of the same name replaces the default one.
+        own = {name for name, _ in monitors}
+        installed = [m for m in default_monitors(config.safety) if m[0] not in own]
+        installed += list(monitors)
+        runner = Runner(built, runtime, supervisor, rate_hz=config.rate_hz, monitors=installed)
         truth = runtime.extras.get("ground_truth")
         metrics = MetricsCollector(
             runtime,
@@ -173,6 +190,7 @@ class Session:
             seed=seed,
             backend=config.backend.type,
             autonomy=supervisor.autonomy.value,
+            monitors=[name for name, _ in installed],
             versions=_versions(),
             argv=sys.argv,
         )

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import bisect
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,7 @@ import numpy.typing as npt
 
 from executive.geometry import Pose
 from executive.motion import ArmDriver
-from perception.scene import Scene, TrackState
+from perception.scene import TIP_ANCHOR, Instrument, Scene, TrackState
 from perception.tracking import BiasEstimate, BiasParams, KinematicBiasEstimator
 
 FloatArray = npt.NDArray[np.float64]
@@ -42,6 +43,33 @@ DEFAULT_ANCHOR_OFFSETS: dict[str, tuple[float, float, float]] = {
     "pch": (0.0, -0.0026, -0.006),  # CentralScrew, behind and beside the hook
 }
 
+#: Every keypoint that is rigid in the tool frame, per tool, as the twin builds them
+#: (``sim/instruments.py``; a test keeps the two equal). The FBF's tips ride on the jaws and are
+#: left out. When the anchor is hidden (the PCH's ``CentralScrew`` faces away from the camera
+#: once the hook stands orthogonal to the surface; the FBF's ``Center`` is not measured with
+#: the jaws open) the bias is still measured through whichever of these vision confirms.
+DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
+    "fbf": {
+        "Head": (0.0, 0.0, -0.012),
+        "Edge": (0.0, 0.0026, -0.006),
+        "Center": (0.0, 0.0, 0.0),
+    },
+    "pch": {
+        "LeftScrewBottom": (-0.0016, -0.0026, -0.0085),
+        "LeftScrewTop": (-0.0016, -0.0026, -0.0045),
+        "CentralScrew": (0.0, -0.0026, -0.006),
+        "StartHook": (0.0, 0.0, -0.0035),
+        "CentralHook": (0.0, 0.0, 0.0),
+        "TipHook": (0.0, 0.002, 0.0008),
+        "RightScrewTop": (0.0016, -0.0026, -0.0045),
+        "RightScrewBottom": (0.0016, -0.0026, -0.0085),
+    },
+}
+
+#: Best first: the state that describes an instrument seen through several keypoints.
+_STATE_RANK = {TrackState.CONFIRMED: 0, TrackState.COASTING: 1, TrackState.TENTATIVE: 2,
+               TrackState.LOST: 3}
+
 
 @dataclass(frozen=True)
 class CorrectionState:
@@ -51,8 +79,25 @@ class CorrectionState:
     enabled: bool
 
 
+def _anchor_name(instrument: str) -> str | None:
+    try:
+        return TIP_ANCHOR[Instrument(instrument)]
+    except ValueError:  # an instrument perception does not know: only its anchor offset
+        return None
+
+
 class VisualCorrection:
-    """One arm's bias estimate and the target correction it implies."""
+    """One arm's bias estimate and the target correction it implies.
+
+    Args:
+        driver: the arm.
+        instrument: perception's name for the arm's instrument.
+        anchor_offset: the tracked anchor keypoint in the tool frame.
+        keypoint_offsets: more keypoints rigid in the tool frame (name → offset). The anchor is
+            preferred whenever it is confirmed (its accuracy is the measured one); in a Scene
+            where it is not, every confirmed keypoint of this table gives a sample of the same
+            bias, ``tracked_k - measured_cp ∘ offset_k``, and their mean is folded in.
+    """
 
     def __init__(
         self,
@@ -60,6 +105,7 @@ class VisualCorrection:
         instrument: str,
         anchor_offset: npt.ArrayLike = (0.0, 0.0, 0.0),
         *,
+        keypoint_offsets: Mapping[str, npt.ArrayLike] | None = None,
         enabled: bool = True,
         params: BiasParams | None = None,
         history: int = 64,
@@ -67,54 +113,104 @@ class VisualCorrection:
         self.driver = driver
         self.instrument = instrument
         self.anchor_offset = np.asarray(anchor_offset, dtype=np.float64)
+        self.anchor = _anchor_name(instrument)
+        self.keypoint_offsets = {
+            name: np.asarray(offset, dtype=np.float64)
+            for name, offset in (keypoint_offsets or {}).items()
+            if name != self.anchor
+        }
         self.enabled = enabled
         self.estimator = KinematicBiasEstimator(params)
         self._stamps: deque[float] = deque(maxlen=history)
-        self._anchors: deque[FloatArray] = deque(maxlen=history)
+        self._poses: deque[Pose] = deque(maxlen=history)
         self._last_scene_stamp: float | None = None
+        #: The newest measured vision/kinematics residual (tracked − kinematic), camera frame,
+        #: and the Scene stamp it belongs to; what a consistency monitor (DESIGN §8.11) reads.
+        self.last_residual: FloatArray | None = None
+        self.last_residual_stamp: float | None = None
 
     def kinematic_anchor(self, pose: Pose) -> FloatArray:
         return pose.apply(self.anchor_offset)
 
     def record_kinematics(self) -> None:
-        """Remember where the kinematics put the anchor now (called every tick)."""
+        """Remember where the kinematics put the tool now (called every tick)."""
         measured = self.driver.measured_cp_camera()
         if self._stamps and measured.stamp <= self._stamps[-1]:
             return
         self._stamps.append(measured.stamp)
-        self._anchors.append(self.kinematic_anchor(measured.value))
+        self._poses.append(measured.value)
 
     def update(self, scene: Scene | None) -> BiasEstimate:
-        """Fold in a new Scene's tracked anchor (each Scene once)."""
+        """Fold in a new Scene's measured residual (each Scene once)."""
         self.record_kinematics()
         if scene is None or scene.stamp == self._last_scene_stamp:
             return self.estimator.estimate
         self._last_scene_stamp = scene.stamp
-        estimate = scene.instruments.get(self.instrument)
-        kinematic = self._anchor_at(scene.stamp)
-        if estimate is None or estimate.tip is None or kinematic is None:
+        residual = self._residual(scene)
+        if residual is None:
             return self.estimator.estimate
-        return self.estimator.update(estimate.tip, kinematic, estimate.tip_state)
+        self.last_residual, self.last_residual_stamp = residual, scene.stamp
+        return self.estimator.update(residual, np.zeros(3), TrackState.CONFIRMED)
 
-    def _anchor_at(self, stamp: float) -> FloatArray | None:
-        """The kinematic anchor at ``stamp``, linearly interpolated in the history."""
+    def _residual(self, scene: Scene) -> FloatArray | None:
+        """``tracked - kinematic`` for this Scene: the anchor's, else the mean of the others'."""
+        estimate = scene.instruments.get(self.instrument)
+        if estimate is None:
+            return None
+        if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
+            kinematic = self._point_at(scene.stamp, self.anchor_offset)
+            if kinematic is None or not np.all(np.isfinite(estimate.tip)):
+                return None
+            out: FloatArray = np.asarray(estimate.tip, dtype=np.float64) - kinematic
+            return out
+        samples = []
+        for name, offset in self.keypoint_offsets.items():
+            track = estimate.tracks.get(name)
+            if track is None or track.state is not TrackState.CONFIRMED:
+                continue
+            kinematic = self._point_at(scene.stamp, offset)
+            if kinematic is not None and np.all(np.isfinite(track.position)):
+                samples.append(np.asarray(track.position, dtype=np.float64) - kinematic)
+        if not samples:
+            return None
+        mean: FloatArray = np.mean(samples, axis=0)
+        return mean
+
+    def _point_at(self, stamp: float, offset: FloatArray) -> FloatArray | None:
+        """Where the kinematics put the tool-frame point ``offset`` at ``stamp`` (linearly
+        interpolated in the history)."""
         if not self._stamps:
             return None
         stamps = list(self._stamps)
         i = bisect.bisect_left(stamps, stamp)
         if i == 0:
-            return self._anchors[0] if abs(stamps[0] - stamp) < 0.2 else None
+            return self._poses[0].apply(offset) if abs(stamps[0] - stamp) < 0.2 else None
         if i >= len(stamps):
-            return self._anchors[-1] if stamp - stamps[-1] < 0.2 else None
+            return self._poses[-1].apply(offset) if stamp - stamps[-1] < 0.2 else None
         t0, t1 = stamps[i - 1], stamps[i]
         w = (stamp - t0) / (t1 - t0) if t1 > t0 else 0.0
-        out: FloatArray = (1.0 - w) * self._anchors[i - 1] + w * self._anchors[i]
+        out: FloatArray = ((1.0 - w) * self._poses[i - 1].apply(offset)
+                           + w * self._poses[i].apply(offset))
         return out
 
     @property
     def state(self) -> CorrectionState:
         estimate = self.estimator.estimate
         return CorrectionState(estimate.bias, estimate.converged, estimate.samples, self.enabled)
+
+    def track_state(self, scene: Scene | None) -> TrackState:
+        """How well vision sees the tool in ``scene``: the anchor's track state while it has
+        one; otherwise the best state among the other keypoints of :attr:`keypoint_offsets`."""
+        if scene is None:
+            return TrackState.LOST
+        estimate = scene.instruments.get(self.instrument)
+        if estimate is None:
+            return TrackState.LOST
+        if estimate.tip is not None and estimate.tip_state is not TrackState.LOST:
+            return estimate.tip_state
+        states = [track.state for name, track in estimate.tracks.items()
+                  if name in self.keypoint_offsets]
+        return min(states, key=_STATE_RANK.__getitem__, default=TrackState.LOST)
 
     def _bias(self) -> FloatArray:
         estimate = self.estimator.estimate
@@ -132,12 +228,19 @@ class VisualCorrection:
         return target.with_position(target.position - self._bias())
 
     def tracked(self, scene: Scene | None) -> FloatArray | None:
-        """The Scene's tracked anchor, if it is a measurement (not a coast)."""
+        """Where vision measured the anchor in this Scene (not a coast): the anchor's track,
+        else the other confirmed keypoints carried to the anchor through the kinematic
+        orientation (whose ≈ 2° error moves them by ≈ 0.3 mm over these lever arms)."""
         if scene is None:
             return None
         estimate = scene.instruments.get(self.instrument)
-        if estimate is None or estimate.tip is None or estimate.tip_state is not (
-            TrackState.CONFIRMED
-        ):
+        if estimate is None:
             return None
-        return np.asarray(estimate.tip, dtype=np.float64)
+        if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
+            return np.asarray(estimate.tip, dtype=np.float64)
+        residual = self._residual(scene)
+        kinematic = self._point_at(scene.stamp, self.anchor_offset)
+        if residual is None or kinematic is None:
+            return None
+        out: FloatArray = kinematic + residual
+        return out

@@ -163,8 +163,11 @@ def scene_target(scene: Scene, target: str) -> FloatArray | None:
     return first_target(scene.boundary_points)
 
 
-def _measured(scene: Scene, instrument: str) -> bool:
-    """Whether the Scene *measured* the instrument's tip (a confirmed track, not a coast)."""
+def _measured(scene: Scene, instrument: str, correction: Any = None) -> bool:
+    """Whether the Scene *measured* the instrument (a confirmed track, not a coast): its anchor,
+    or with the arm's visual correction any keypoint that measures the bias."""
+    if correction is not None:
+        return bool(correction.track_state(scene) is TrackState.CONFIRMED)
     estimate = scene.instruments.get(instrument)
     return estimate is not None and estimate.tip_state is TrackState.CONFIRMED
 
@@ -233,8 +236,10 @@ class Approach(Skill[ApproachParams]):
                 arm.jaw_servo(wanted)
                 arm.hold()
                 return Status.RUNNING
-        lost = track_problem(scene, self._instrument) if self.params.require_track else None
-        if lost is None and _measured(scene, self._instrument):
+        correction = arm.correction
+        lost = (track_problem(scene, self._instrument, correction)
+                if self.params.require_track else None)
+        if lost is None and _measured(scene, self._instrument, correction):
             self._last_tracked = arm.true_pose().position
             self._tracked_once = True
         elif (lost is not None and not self._tracked_once

@@ -102,7 +102,7 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         if problem is not None or scene is None:
             return self.fail(f"cannot follow the boundary: {problem}")
         if p.require_track:
-            lost = track_problem(scene, self._instrument)
+            lost = track_problem(scene, self._instrument, self.arm(p.arm).correction)
             if lost is not None:
                 return self.fail(f"lost track: {lost}")
         boundary = finite_points(scene.boundary_points)

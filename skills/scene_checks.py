@@ -44,11 +44,23 @@ def instrument_of(handle: Any) -> str:
     return str(handle.driver.arm.tool)
 
 
-def track_problem(scene: Scene, instrument: str) -> str | None:
-    """Why the Scene's track of ``instrument``'s tip is unusable (lost), or ``None``."""
+def track_problem(scene: Scene, instrument: str, correction: Any = None) -> str | None:
+    """Why the Scene's track of ``instrument``'s tip is unusable (lost), or ``None``.
+
+    With the arm's visual correction, the tool counts as seen while any keypoint it can measure
+    the bias through is tracked (:meth:`executive.visual.VisualCorrection.track_state`), not
+    only the anchor: the PCH's anchor is hidden whenever the hook stands orthogonal to the
+    surface, which is how it cuts.
+    """
     estimate = scene.instruments.get(instrument)
     if estimate is None:
         return f"{instrument} is not tracked in the Scene"
+    if correction is not None and (estimate.tip is None
+                                   or estimate.tip_state is TrackState.LOST):
+        if correction.track_state(scene) is not TrackState.LOST:
+            return None
+        return (f"{instrument} tip track lost ({estimate.tip_state.value}; no other keypoint "
+                "with a known offset tracked)")
     if estimate.tip is None or estimate.tip_state is TrackState.LOST:
         return f"{instrument} tip track lost ({estimate.tip_state.value})"
     if not np.all(np.isfinite(estimate.tip)):

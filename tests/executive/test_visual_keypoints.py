@@ -1,0 +1,131 @@
+"""The bias is measured through any keypoint rigid in the tool frame when the anchor is hidden.
+
+The PCH's anchor (CentralScrew) faces away from the camera once the hook stands orthogonal to
+the surface; vision still sees the hook. Each confirmed keypoint with a known tool-frame offset
+gives the same bias, ``tracked - measured_cp ∘ offset``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from executive.devices.interfaces import Stamped
+from executive.geometry import Pose
+from executive.visual import DEFAULT_KEYPOINT_OFFSETS, VisualCorrection
+from perception.scene import (
+    TIP_ANCHOR,
+    Instrument,
+    InstrumentEstimate,
+    KeypointTrack,
+    Scene,
+    TrackState,
+)
+
+BIAS = np.array([0.003, -0.002, 0.001])
+POSE = Pose(np.array([0.01, 0.02, 0.09]), Rotation.from_euler("xyz", [20, -30, 50],
+                                                             degrees=True).as_matrix())
+PCH = DEFAULT_KEYPOINT_OFFSETS["pch"]
+
+
+@dataclass
+class StubDriver:
+    """Kinematics that stand still at POSE (what VisualCorrection reads)."""
+
+    stamp: float = 0.0
+
+    def measured_cp_camera(self) -> Any:
+        return Stamped(POSE, self.stamp)
+
+
+def track(name: str, position: np.ndarray, state: TrackState = TrackState.CONFIRMED
+          ) -> KeypointTrack:
+    return KeypointTrack(name, position, np.zeros(3), np.eye(3) * 1e-8, state)
+
+
+def scene(stamp: float, visible: dict[str, TrackState]) -> Scene:
+    """A Scene where the true tool is POSE shifted by BIAS; ``visible`` names the tracks."""
+    tracks = {name: track(name, POSE.apply(np.array(PCH[name])) + BIAS, state)
+              for name, state in visible.items()}
+    anchor = tracks.get(TIP_ANCHOR[Instrument.PCH])
+    tip = None if anchor is None or anchor.state is TrackState.LOST else anchor.position
+    tip_state = anchor.state if anchor is not None else TrackState.LOST
+    estimate = InstrumentEstimate(Instrument.PCH, tracks, tip, tip_state)
+    return Scene(stamp=stamp, completed=stamp, instruments={"pch": estimate})
+
+
+def correction() -> tuple[VisualCorrection, StubDriver]:
+    driver = StubDriver()
+    c = VisualCorrection(driver, "pch", PCH["CentralScrew"],  # type: ignore[arg-type]
+                         keypoint_offsets=PCH)
+    return c, driver
+
+
+def feed(c: VisualCorrection, driver: StubDriver, visible: dict[str, TrackState], n: int = 12
+         ) -> None:
+    for i in range(n):
+        driver.stamp = 0.1 * i
+        c.update(scene(0.1 * i, visible))
+
+
+def test_with_the_anchor_hidden_the_hook_keypoints_measure_the_bias() -> None:
+    c, driver = correction()
+    feed(c, driver, {"CentralScrew": TrackState.LOST, "TipHook": TrackState.CONFIRMED,
+                     "CentralHook": TrackState.CONFIRMED})
+    state = c.state
+    assert state.converged
+    assert state.bias is not None
+    assert np.allclose(state.bias, BIAS, atol=1e-9)
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS, atol=1e-9)
+
+
+def test_the_anchor_equivalent_tracked_position_is_where_the_anchor_truly_is() -> None:
+    c, driver = correction()
+    feed(c, driver, {"TipHook": TrackState.CONFIRMED}, n=2)
+    tracked = c.tracked(scene(0.1, {"TipHook": TrackState.CONFIRMED}))
+    assert tracked is not None
+    assert np.allclose(tracked, POSE.apply(np.array(PCH["CentralScrew"])) + BIAS, atol=1e-9)
+
+
+@pytest.mark.parametrize(("visible", "expected"), [
+    ({"CentralScrew": TrackState.CONFIRMED}, TrackState.CONFIRMED),
+    ({"CentralScrew": TrackState.LOST, "TipHook": TrackState.COASTING}, TrackState.COASTING),
+    ({"CentralScrew": TrackState.LOST, "TipHook": TrackState.COASTING,
+      "StartHook": TrackState.CONFIRMED}, TrackState.CONFIRMED),
+    ({"CentralScrew": TrackState.LOST}, TrackState.LOST),
+    ({}, TrackState.LOST),
+])
+def test_the_tool_counts_as_seen_through_its_best_tracked_keypoint(
+        visible: dict[str, TrackState], expected: TrackState) -> None:
+    c, _ = correction()
+    assert c.track_state(scene(0.0, visible)) is expected
+
+
+def test_coasting_keypoints_are_predictions_and_measure_nothing() -> None:
+    c, driver = correction()
+    feed(c, driver, {"TipHook": TrackState.COASTING})
+    assert c.state.samples == 0
+    assert c.last_residual is None
+
+
+def test_without_offsets_only_the_anchor_counts_as_before() -> None:
+    driver = StubDriver()
+    c = VisualCorrection(driver, "pch", PCH["CentralScrew"])  # type: ignore[arg-type]
+    feed(c, driver, {"TipHook": TrackState.CONFIRMED})
+    assert c.state.samples == 0
+    assert c.track_state(scene(0.0, {"TipHook": TrackState.CONFIRMED})) is TrackState.LOST
+
+
+def test_the_default_offsets_are_the_twins_instrument_geometry() -> None:
+    from sim.instruments import FBF_KEYPOINTS, PCH_KEYPOINTS
+
+    for table, truth in ((DEFAULT_KEYPOINT_OFFSETS["pch"], PCH_KEYPOINTS),
+                         (DEFAULT_KEYPOINT_OFFSETS["fbf"], FBF_KEYPOINTS)):
+        assert set(table) == set(truth)
+        for name, offset in table.items():
+            assert np.allclose(offset, truth[name], atol=1e-12), name
