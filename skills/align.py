@@ -12,6 +12,15 @@ the tool turns toward it by at most ``max_rate`` × the time since the last comm
 driver's own per-command cap applies as well); the tool-tip position stays where it was when
 the skill started. SUCCESS once the measured orientation is within ``tolerance`` of the
 target. FAILURE without a Scene, with a stale one, or without a (finite) surface frame.
+
+``lean`` tilts the mapped orientation's shaft (tool z) away from the camera's line of sight,
+in the plane of the shaft and that line, by the given angle. A PCH standing exactly on the
+surface normal is seen by an endoscope looking 20-35 deg off that normal almost down its shaft:
+the 8 mm shaft then hides the clevis, its screws and the hook's bend (the twin measured every
+PCH keypoint but the hook's tip occluded, by 3-15 mm of shaft, at the boundary), so vision
+loses the instrument exactly when it cuts. Leaning the shaft back by 30-40 deg keeps the hook
+off the liver (the reason for the orthogonal alignment) and shows the instrument from the
+side, as a PSM entering through its own port does. 0 (the default) is the paper's mapping.
 """
 
 from __future__ import annotations
@@ -20,10 +29,12 @@ import math
 from collections.abc import Mapping
 from typing import Any, ClassVar, Literal
 
+import numpy as np
+import numpy.typing as npt
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from executive.geometry import Pose
+from executive.geometry import Pose, rotation_between
 from executive.skill import Skill
 from executive.tree.units import Angle, AngularSpeed, Duration
 from skills.frames import (
@@ -37,7 +48,29 @@ from skills.frames import (
 )
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, scene_problem
 
+FloatArray = npt.NDArray[np.float64]
+
 ROLE_MAPPINGS: Mapping[str, AxisMapping] = {"grasp": GRASP_MAPPING, "dissect": DISSECT_MAPPING}
+
+
+def lean_away_from_camera(rotation: FloatArray, point: FloatArray, angle: float) -> FloatArray:
+    """``rotation`` turned so that its z axis leans ``angle`` further from the camera's line of
+    sight through ``point`` (camera frame: the camera sits at the origin).
+
+    The turn is about the axis normal to both z and the line of sight; when z lies along the
+    line itself, the lean goes toward camera x (any direction is as good, this one is fixed).
+    """
+    z = rotation[:, 2]
+    sight = point / np.linalg.norm(point)  # from the camera into the scene
+    away = z - float(z @ sight) * sight  # z's component across the line of sight
+    if np.linalg.norm(away) < 1e-6:
+        away = np.array([1.0, 0.0, 0.0]) - sight[0] * sight
+    away /= np.linalg.norm(away)
+    # z = cos(a) sight' + sin(a) away, with a its angle from the line of sight: add ``angle``.
+    current = math.atan2(float(z @ away), float(z @ sight))
+    leaned = math.cos(current + angle) * sight + math.sin(current + angle) * away
+    out: FloatArray = rotation_between(z, leaned) @ rotation
+    return out
 
 
 class AlignParams(BaseModel):
@@ -53,6 +86,8 @@ class AlignParams(BaseModel):
     tool_x: SurfaceAxis | None = Field(default=None, description="surface axis for tool x")
     tool_y: SurfaceAxis | None = Field(default=None, description="surface axis for tool y")
     tool_z: SurfaceAxis | None = Field(default=None, description="surface axis for tool z")
+    lean: Angle = Field(default=0.0, ge=0, le=math.radians(60.0),
+                        description="shaft leaned away from the camera's line of sight by this")
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
     @model_validator(mode="after")
@@ -93,6 +128,8 @@ class Align(Skill[AlignParams]):
             why = "; ".join(scene.errors) or "not computed"
             return self.fail(f"cannot align: no surface frame in the Scene ({why})")
         target = self._mapping.tool_rotation(frame)
+        if self.params.lean > 0.0:
+            target = lean_away_from_camera(target, frame.origin, self.params.lean)
         arm = self.arm(self.params.arm)
         error = rotation_angle(arm.measured_cp().rotation, target)
         if error <= self.params.tolerance:
