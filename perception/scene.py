@@ -261,6 +261,9 @@ class SceneQuality:
     skeleton_points: int = 0
     cloud_valid_fraction: float = 0.0
     mask_confidence: Mapping[str, float] = field(default_factory=dict)
+    #: of the boundary points, how many were carried from earlier frames because an instrument
+    #: hides them now (:mod:`perception.boundary_memory`); ``boundary_points`` counts measured ones
+    carried_boundary_points: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mask_confidence", MappingProxyType(dict(self.mask_confidence)))

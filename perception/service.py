@@ -54,6 +54,7 @@ import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from perception.boundary import BoundaryParams, BoundaryQuality, BoundaryResult, extract_boundary
+from perception.boundary_memory import BoundaryMemory, BoundaryMemoryParams
 from perception.keypoints import KeypointBackend, KeypointDetections, OracleKeypointNoise
 from perception.lifting import LiftingParams, lift_points
 from perception.scene import (
@@ -269,6 +270,7 @@ class PerceptionConfig(_Model):
     boundary: BoundaryParams = BoundaryParams()
     lifting: LiftingParams = LiftingParams()
     tracking: TrackingParams = TrackingParams()
+    boundary_memory: BoundaryMemoryParams = BoundaryMemoryParams()
     mode: Literal["thread", "lockstep"] = "thread"
     period: Duration = Field(0.1, ge=0.0, description="time between captures, seconds")
     max_frame_age: Duration = Field(
@@ -406,6 +408,7 @@ class PerceptionPipeline:
         boundary: BoundaryParams | None = None,
         lifting: LiftingParams | None = None,
         tracking: TrackingParams | None = None,
+        boundary_memory: BoundaryMemoryParams | None = None,
         max_frame_age: float = 0.3,
     ) -> None:
         if cloud not in ("stereo", "depth"):
@@ -422,6 +425,7 @@ class PerceptionPipeline:
         maps = self.matcher.maps if self.matcher is not None else rectification_maps(calibration)
         self.rectifier = _LeftRectifier(calibration, maps)
         self.trackers = {i.value: InstrumentTracker(i, self.tracking_params) for i in Instrument}
+        self.boundary_memory = BoundaryMemory(boundary_memory)
         self._rays: FloatArray | None = None
         self.last_report: FrameReport | None = None
         #: exceptions raised inside backends and stages, turned into Scene errors
@@ -439,6 +443,7 @@ class PerceptionPipeline:
             boundary=config.boundary,
             lifting=config.lifting,
             tracking=config.tracking,
+            boundary_memory=config.boundary_memory,
             max_frame_age=config.max_frame_age,
         )
 
@@ -512,7 +517,14 @@ class PerceptionPipeline:
             keypoint_notes=detections.notes if detections is not None else (),
         )
         measured = boundary if boundary is not None and boundary.ok else None
+        merged = self.boundary_memory.merge(
+            frame.stamp,
+            measured.boundary_points if measured is not None else np.zeros((0, 3)),
+            measured.boundary_pixels if measured is not None else np.zeros((0, 2)),
+            occluders,
+        )
         quality = SceneQuality(
+            carried_boundary_points=merged.carried,
             boundary_points=measured.boundary_count if measured is not None else 0,
             skeleton_points=boundary.skeleton_count if boundary is not None else 0,
             cloud_valid_fraction=valid_fraction,
@@ -526,8 +538,7 @@ class PerceptionPipeline:
             cloud=cloud,
             skeleton_points=(boundary.skeleton_points if boundary is not None
                              else np.zeros((0, 3))),
-            boundary_points=(measured.boundary_points if measured is not None
-                             else np.zeros((0, 3))),
+            boundary_points=merged.points,
             surface_frame=measured.surface_frame if measured is not None else None,
             boundary_deviation=measured.deviation_mean if measured is not None else None,
             boundary_deviation_max=measured.deviation_max if measured is not None else None,
