@@ -51,11 +51,18 @@ class GroundTruthSource(Protocol):
     def instrument_pose(self, tool: str) -> Pose: ...
 
 
+#: Slices along the boundary's axis whose means the spline is fitted to (60 mm / 100: 0.6 mm).
+SPLINE_BINS = 100
+
+
 def spline_rmse(points: npt.ArrayLike) -> float | None:
     """RMSE of ``points`` (N, 3) about a smoothing cubic spline along their principal axis.
 
-    The smoothing is chosen by generalised cross-validation (scipy), so the spline follows the
-    boundary's shape but not the scatter between Scenes. ``None`` for fewer than 8 points or
+    In the points' principal frame (t along the first axis), the two cross coordinates are each
+    fitted as a smoothing spline of t, with the smoothing chosen by generalised
+    cross-validation (scipy), so the spline follows the boundary's shape but not the scatter
+    between Scenes; the residual of a point is its distance across the axis from the spline
+    (scatter *along* a boundary is no inconsistency of it). ``None`` for fewer than 8 points or
     when scipy finds the fit ill-posed.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -64,30 +71,35 @@ def spline_rmse(points: npt.ArrayLike) -> float | None:
         return None
     centred = p - p.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    t = centred @ vt[0]
-    order = np.argsort(t, kind="stable")
-    t, p = t[order], p[order]
-    # make_smoothing_spline needs strictly increasing abscissae: merge exact ties.
-    keep = np.concatenate([[True], np.diff(t) > 1e-9])
-    if keep.sum() < 8:
+    local = centred @ vt.T  # columns: along, across 1, across 2
+    t = local[:, 0]
+    # Unit-scale abscissa and values: the smoothing parameter search is numerically fragile on
+    # millimetre-spaced abscissae in metres.
+    span = float(t.max() - t.min()) or 1.0
+    s = (t - t.min()) / span
+    # A round records every boundary point of every Scene (tens of thousands, many abscissae a
+    # hair apart), on which scipy's GCV search is ill-posed: fit to the means of at most
+    # SPLINE_BINS equal slices along the axis, weighted by how many points each holds. Every
+    # point still counts in the RMSE, against the spline.
+    bins = np.minimum((s * SPLINE_BINS).astype(int), SPLINE_BINS - 1)
+    counts = np.bincount(bins, minlength=SPLINE_BINS)
+    used = counts > 0
+    if used.sum() < 8:
         return None
-    # Unit-scale abscissa and centred values: the smoothing parameter search is numerically
-    # fragile on millimetre-spaced abscissae in metres.
-    span = float(t[-1] - t[0]) or 1.0
-    s = (t - t[0]) / span
-    mean = p.mean(axis=0)
-    residuals = np.zeros_like(p)
-    for axis in range(3):
-        # fit on the distinct abscissae; every point, duplicates included, counts in the RMSE
-        values = (p[:, axis] - mean[axis]) / span
+    s_fit = np.bincount(bins, weights=s, minlength=SPLINE_BINS)[used] / counts[used]
+    weights = counts[used].astype(np.float64)
+    squared = np.zeros(len(p))
+    for axis in (1, 2):
+        values = local[:, axis] / span
+        v_fit = np.bincount(bins, weights=values, minlength=SPLINE_BINS)[used] / counts[used]
         try:
-            spline = make_smoothing_spline(s[keep], values[keep])
+            spline = make_smoothing_spline(s_fit, v_fit, w=weights)
         except ValueError:
-            # scipy refuses an ill-posed fit (e.g. all points at one abscissa after merging):
-            # no spline, so no RMSE — never a number made up from a failed fit.
+            # scipy refuses an ill-posed fit: no spline, so no RMSE — never a number made up
+            # from a failed fit.
             return None
-        residuals[:, axis] = (values - spline(s)) * span
-    return float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
+        squared += ((values - spline(s)) * span) ** 2
+    return float(np.sqrt(np.mean(squared)))
 
 
 @dataclass

@@ -25,7 +25,8 @@ def test_scatter_about_the_curve_is_what_the_rmse_measures() -> None:
     sigma = 3e-4
     points = np.concatenate([curve() + rng.normal(0, sigma, (200, 3)) for _ in range(5)])
     rmse = spline_rmse(points)
-    assert rmse == pytest.approx(sigma * np.sqrt(3), rel=0.15)
+    # The distance across the curve: the two cross axes' scatter, not the one along it.
+    assert rmse == pytest.approx(sigma * np.sqrt(2), rel=0.15)
 
 
 def test_too_few_points_give_no_rmse_rather_than_a_number() -> None:
@@ -56,3 +57,15 @@ root:
     assert first["duration_s"] > second["duration_s"]
     assert first["boundary_samples"] > 0
     assert summary["separation_fraction"] is None  # no ground truth: no number
+
+
+def test_a_whole_round_of_dense_scenes_still_gets_an_rmse() -> None:
+    # A round records every boundary point of every Scene: tens of thousands of points a hair
+    # apart along the axis, on which a spline fitted point by point is ill-posed (scipy's GCV
+    # refused 2000 such points). The number must still come out, and be the scatter.
+    rng = np.random.default_rng(1)
+    sigma = 2e-4
+    points = np.concatenate([curve(400) + rng.normal(0, sigma, (400, 3)) for _ in range(50)])
+    rmse = spline_rmse(points)
+    assert rmse is not None
+    assert rmse == pytest.approx(sigma * np.sqrt(2), rel=0.1)
