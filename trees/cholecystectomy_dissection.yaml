@@ -45,7 +45,10 @@ root:
                     child:
                       skill: align
                       name: align_hook
-                      params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg}
+                      # Orthogonal to the surface, the shaft leaned 35 deg back from the
+                      # camera's line of sight: seen down its shaft the PCH hides every keypoint
+                      # but the hook's tip (skills/align.py, "lean").
+                      params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg, lean: 35 deg}
                 - skill: confirm
                   name: checkpoint_before_energy
                   params: {message: "Gallbladder grasped and tensioned, hook aligned. Start dissecting with energy?"}
@@ -67,7 +70,7 @@ root:
               until:
                 condition: separated
                 params: {min_points: 5, frames: 3}
-              max_repetitions: 30
+              max_repetitions: 15
               child:
                 selector:
                   name: round_or_observe
@@ -96,6 +99,25 @@ root:
                           - condition: separated
                             name: boundary_gone
                             params: {min_points: 5, frames: 1}
+                    # The round failed with boundary left (an energy interlock tripped: the
+                    # hook strayed more than 2 mm from a boundary that moved as it was cut; the
+                    # start could not be reached): energy is already off; back the hook off and
+                    # start the next round from a fresh look. max_repetitions bounds the tries.
+                    - sequence:
+                        name: back_off_for_next_round
+                        children:
+                          - timeout:
+                              duration: 10 s
+                              child:
+                                skill: retract
+                                name: back_off_hook
+                                params: {arm: psm1, distance: 3 mm, along: "-z", speed: 5 mm/s}
+                          - timeout:
+                              duration: 3 s
+                              child:
+                                skill: wait_for_scene
+                                name: look_again
+                                params: {max_age: 300 ms, min_points: 0, new: true}
 
       - parallel:
           name: retract_both_arms

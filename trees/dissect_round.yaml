@@ -51,6 +51,12 @@ root:
                       name: retension
                       params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm,
                                outlier: 6 mm, outlier_jump: 1.5 mm}
+                # The extra pull could not bring it under 0.5 mm (what remains of the boundary
+                # after a round is shorter and held at its cut end): still straight enough to
+                # cut along, the same 1 mm that decides whether to re-tension at all.
+                - condition: boundary_linear
+                  name: linear_enough
+                  params: {max_deviation: 1 mm}
 
           - timeout:
               duration: 20 s

@@ -117,7 +117,8 @@ root:
                   along: "-z"
                   max_deviation: 0.5 mm
                   step: $pull_step
-                  max_total: 15 mm
+                  # The twin's largest bows (5 mm mean deviation) need 15-20 mm (docs/sim.md).
+                  max_total: 20 mm
                   settle_frames: 3
                   # The twin's bows reach 5 mm (seed 3 reads 3.0-3.4 mm before the pull): an
                   # absolute 3 mm outlier test took no step at all. Above any real bow, and
