@@ -100,9 +100,13 @@ class Selector(RuntimeNode, py_trees.composites.Selector):
 class Parallel(RuntimeNode, py_trees.composites.Composite):
     """Tick every unfinished child each tick.
 
-    Policies: ``all`` succeeds when every child has succeeded and fails at the first failure;
-    ``one`` succeeds at the first success and fails when all have failed; ``n`` succeeds when
-    ``n`` children have succeeded and fails as soon as that has become impossible. When the
+    Policies: ``all`` succeeds when every child has succeeded; ``one`` at the first success;
+    ``n`` when ``n`` children have succeeded. ``all`` and ``one`` fail at the first failure (as
+    py_trees' parallels do): the children are parts of one action, and a part that failed
+    must not leave the others running. ``one`` once failed only when *every* child had: the
+    twin showed why that is wrong -- ``follow_boundary`` refused an unsafe target, and the
+    ``energize`` beside it kept the energy on, the hook held still, until the round's 30 s
+    on-time cap. ``n`` fails as soon as ``n`` successes have become impossible. When the
     parallel finishes, children still running are stopped (safe stop included).
     """
 
@@ -137,7 +141,7 @@ class Parallel(RuntimeNode, py_trees.composites.Composite):
         new_status = Status.RUNNING
         if succeeded >= self.required:
             new_status = Status.SUCCESS
-        elif len(self.children) - failed < self.required:
+        elif (failed and self.policy_name != "n") or len(self.children) - failed < self.required:
             new_status = Status.FAILURE
         if new_status is not Status.RUNNING:
             self.stop(new_status)

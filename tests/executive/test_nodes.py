@@ -198,7 +198,10 @@ def test_repeat_fails_when_a_pass_fails() -> None:
     [
         ("policy: all", ["success", "success", "success"], RunState.SUCCEEDED),
         ("policy: all", ["success", "failure", "running"], RunState.FAILED),
-        ("policy: one", ["failure", "success", "running"], RunState.SUCCEEDED),
+        ("policy: one", ["running", "success", "running"], RunState.SUCCEEDED),
+        # A failed part fails the whole: the others must not run on (energy beside a refused
+        # motion stayed on until its cap when this was SUCCEEDED-by-the-next-success).
+        ("policy: one", ["failure", "success", "running"], RunState.FAILED),
         ("policy: one", ["failure", "failure", "failure"], RunState.FAILED),
         ("policy: n\n    n: 2", ["success", "running", "success"], RunState.SUCCEEDED),
         ("policy: n\n    n: 2", ["failure", "failure", "success"], RunState.FAILED),

@@ -44,7 +44,9 @@ def test_a_refusal_before_any_grant_fails_with_the_controller_reason() -> None:
     rig = rig_with(guarded(beside_wait("2 s")))
     rig.energy_unit.pedal_pressed = True  # single energy source: the surgeon's pedal
     run(rig)
-    assert rig.state is RunState.SUCCEEDED  # the wait finished; energize failed beside it
+    # A refused energy request fails the cut: the motion beside it is stopped, not left to
+    # run on without energy (parallel(one) fails at the first failure).
+    assert rig.state is RunState.FAILED
     detail = end_of(rig)["detail"]
     assert detail.startswith("energy refused (pedal_pressed) after 0 pulses")
     assert rig.energy_unit.on_intervals() == []
