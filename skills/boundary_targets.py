@@ -64,10 +64,32 @@ def angle_between(a: npt.ArrayLike, b: npt.ArrayLike) -> float:
     return float(np.arccos(np.clip(float(ua @ ub), -1.0, 1.0)))
 
 
-def first_target(boundary: npt.ArrayLike) -> FloatArray | None:
-    """The first boundary point (perception orders them clockwise from the centre)."""
+#: A round does not start on a fragment shorter than this, cut off from the rest by a gap
+#: larger than :data:`FRAGMENT_GAP`: what such a fragment shows is the edge of a stretch
+#: already cut (still beside the liver bed it lay on, so still "adjacent") or a stray
+#: detection. In the twin (seed 4) a 2-point fragment 16 mm before the boundary made every
+#: round from the third on start there and end at once: nothing lay within the 10 mm lookahead.
+MIN_START_RUN = 0.003
+FRAGMENT_GAP = 0.003
+
+
+def first_target(boundary: npt.ArrayLike, *, min_run: float = MIN_START_RUN,
+                 gap: float = FRAGMENT_GAP) -> FloatArray | None:
+    """The first boundary point (perception orders them clockwise from the centre), skipping
+    leading fragments shorter than ``min_run`` that a gap over ``gap`` separates from the rest;
+    a boundary made only of such fragments starts at its first point."""
     points = _points(boundary)
-    return None if points.shape[0] == 0 else np.asarray(points[0], dtype=np.float64)
+    if points.shape[0] == 0:
+        return None
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    breaks = np.flatnonzero(steps > gap)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [points.shape[0] - 1]])
+    for start, end in zip(starts, ends, strict=True):
+        length = float(steps[start:end].sum()) if end > start else 0.0
+        if length >= min_run:
+            return np.asarray(points[start], dtype=np.float64)
+    return np.asarray(points[0], dtype=np.float64)
 
 
 def select_next_target(

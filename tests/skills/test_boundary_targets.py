@@ -173,3 +173,20 @@ def test_property_chosen_target_is_within_lookahead_and_cone_never_behind(
     again = pick(b[::-1], np.asarray(tip), d)
     assert again is not None
     assert again.distance == pytest.approx(choice.distance)
+
+
+def test_a_round_does_not_start_on_a_short_fragment_before_a_gap() -> None:
+    line = np.column_stack([np.linspace(0.0, 0.03, 61), np.zeros(61), np.full(61, 0.1)])
+    stray = np.array([[-0.016, 0.0, 0.1], [-0.0155, 0.0, 0.1]])  # 0.5 mm long, 15.5 mm off
+    start = first_target(np.concatenate([stray, line]))
+    assert start is not None
+    assert np.allclose(start, line[0])
+    # A long enough leading run is where the round starts, gap or not.
+    lead = np.column_stack([np.linspace(-0.02, -0.015, 11), np.zeros(11), np.full(11, 0.1)])
+    start = first_target(np.concatenate([lead, line]))
+    assert start is not None
+    assert np.allclose(start, lead[0])
+    # Only fragments: the first point, rather than no target at all.
+    start = first_target(stray)
+    assert start is not None
+    assert np.allclose(start, stray[0])
