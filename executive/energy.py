@@ -65,6 +65,10 @@ UNIT_HEALTHY = "unit_healthy"
 _BUILT_IN = frozenset({SINGLE_ENERGY_SOURCE, UNIT_HEALTHY})
 
 
+#: Seconds: clock readings that differ by less are the same instant (float sums of periods).
+CLOCK_EPSILON = 1e-6
+
+
 class EnergyLimits(BaseModel):
     """On-time limits (DESIGN §8.8, §8.9). Durations accept units: ``"300 ms"``."""
 
@@ -622,13 +626,16 @@ class EnergyController:
             return None
         limits = self._limits
         continuous = now - self._active.since
-        if continuous >= limits.max_continuous:
+        # A cap that falls on a tick must end the activation in that tick: clock readings are
+        # sums of float periods, and 2.3 - 1.3 came out just under 1.0 s in the twin, so the
+        # cut waited a whole tick more (1.1 s on against a 1.0 s cap).
+        if continuous >= limits.max_continuous - CLOCK_EPSILON:
             return OffCause.CONTINUOUS_CAP, (
                 f"on for {continuous:.3f} s, continuous cap {limits.max_continuous} s"
             )
-        if self._round_on(now) >= limits.max_per_round:
+        if self._round_on(now) >= limits.max_per_round - CLOCK_EPSILON:
             return OffCause.ROUND_CAP, f"round cap {limits.max_per_round} s reached"
-        if self._total_on(now) >= limits.max_total:
+        if self._total_on(now) >= limits.max_total - CLOCK_EPSILON:
             return OffCause.TOTAL_CAP, f"total cap {limits.max_total} s reached"
         return None
 
