@@ -26,8 +26,9 @@ An abort line wakes the reader thread, which then needs the GIL; a tick in progr
 for the interpreter's switch interval (5 ms by default), so ``surgex run`` shortens that to 1 ms
 while an operator input is attached (:func:`favour_operator_threads`).
 
-A FIFO is reopened whenever its writer closes it, so ``echo pause > cmd.fifo`` works any
-number of times during a run; stdin and regular files end the reader at end of file. A reader
+A FIFO is held open read-write, so writers may come and go (``echo pause > cmd.fifo`` works
+any number of times during a run) and no line is lost between two of them; stdin and regular
+files end the reader at end of file. A reader
 waits in ``select`` on its input and on a wake-up pipe, so :meth:`OperatorInput.stop` returns
 promptly even when nobody ever writes.
 """
@@ -66,6 +67,10 @@ def favour_operator_threads() -> float:
     previous = sys.getswitchinterval()
     sys.setswitchinterval(min(previous, OPERATOR_SWITCH_INTERVAL_S))
     return previous
+
+
+#: Seconds of quiet after which a FIFO's unterminated last line is taken as a command.
+PARTIAL_LINE_WAIT = 0.2
 
 
 class Command(str, enum.Enum):
@@ -355,16 +360,19 @@ class OperatorInput:
     def _read_path(self) -> None:
         assert self._path is not None
         fifo = self.is_fifo
-        while not self._stop.is_set():
-            # Non-blocking open: a FIFO without a writer must not hang the reader (or stop()).
-            fd = os.open(self._path, os.O_RDONLY | (os.O_NONBLOCK if fifo else 0))
-            try:
-                # epoll refuses regular files, and reading one never blocks anyway.
-                self._read_fd(fd, wait=fifo)
-            finally:
-                os.close(fd)
-            if not fifo:
-                return  # a regular file: end of file ends the commands
+        # A FIFO is opened read-write (Linux and macOS allow it): holding a write end ourselves,
+        # the reader never sees end of file when a writer closes, so it never has to reopen.
+        # Reopening lost commands: a second writer that opened the FIFO while the old read end
+        # was still open wrote into it, and closing that end after its EOF discarded the line
+        # (the console test of two successive writers failed so, now and then, under load).
+        # Non-blocking, so neither the open nor a read can hang the reader (or stop()).
+        flags = os.O_RDWR | os.O_NONBLOCK if fifo else os.O_RDONLY
+        fd = os.open(self._path, flags)
+        try:
+            # epoll refuses regular files, and reading one never blocks anyway.
+            self._read_fd(fd, wait=fifo)
+        finally:
+            os.close(fd)
 
     def _read_fd(self, fd: int, *, wait: bool = True) -> None:
         """Read lines until end of input or stop; a partial last line is handled at EOF.
@@ -377,9 +385,16 @@ class OperatorInput:
                 selector.register(fd, selectors.EVENT_READ)
                 selector.register(self._wake_r, selectors.EVENT_READ)
             while not self._stop.is_set():
-                ready = {key.fd for key, _ in selector.select()} if wait else {fd}
+                # A FIFO gives no end of file (see _read_path): a last line without its newline
+                # (`printf pause > cmd.fifo`) is taken once the input has been quiet a moment.
+                timeout = PARTIAL_LINE_WAIT if wait and pending else None
+                ready = ({key.fd for key, _ in selector.select(timeout)} if wait else {fd})
                 if self._wake_r in ready or self._stop.is_set():
                     return
+                if wait and not ready:
+                    self._handle(pending.decode("utf-8", errors="replace"))
+                    pending = b""
+                    continue
                 try:
                     chunk = os.read(fd, 4096)
                 except BlockingIOError:

@@ -77,7 +77,7 @@ def test_a_run_scripted_through_stdin_pauses_resumes_and_aborts(tmp_path: Path) 
             child.wait()
     assert code == EXIT_RUN_FAILED, stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["outcome"] == "aborted"
+    assert summary["outcome"] == "aborted", summary
     assert summary["reason"] == "operator abort"
     assert "surgex: pause: accepted, run is paused" in stderr
     assert "unknown command 'nonsense'" in stderr
