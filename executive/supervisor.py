@@ -26,10 +26,14 @@ from __future__ import annotations
 import enum
 import itertools
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from executive.events import EventSink, NullSink
+
+#: Seconds a finishing tree waits for an abort already making the system safe to latch.
+ABORT_LATCH_WAIT = 0.5
 
 
 class RunState(str, enum.Enum):
@@ -124,6 +128,8 @@ class Supervisor:
         self._state = RunState.IDLE
         self._reason = ""
         self._lock = threading.RLock()
+        self._in_flight_lock = threading.Lock()
+        self._aborts_in_flight = 0
         self._ids = itertools.count(1)
         self._pending: list[Confirmation] = []
         self._counters = _Counters()
@@ -182,15 +188,21 @@ class Supervisor:
         """Make safe first, then latch ``aborted``. Always makes safe, even when refused."""
         # Deliberately before taking the lock: an abort must never wait behind a tick that
         # holds it. make_safe is itself thread-safe and idempotent.
-        self._safe(f"abort ({source.value}): {reason}")
-        with self._lock:
-            return self._command(
-                "abort",
-                source,
-                {RunState.IDLE, RunState.RUNNING, RunState.PAUSED},
-                RunState.ABORTED,
-                reason=reason,
-            )
+        with self._in_flight_lock:
+            self._aborts_in_flight += 1
+        try:
+            self._safe(f"abort ({source.value}): {reason}")
+            with self._lock:
+                return self._command(
+                    "abort",
+                    source,
+                    {RunState.IDLE, RunState.RUNNING, RunState.PAUSED},
+                    RunState.ABORTED,
+                    reason=reason,
+                )
+        finally:
+            with self._in_flight_lock:
+                self._aborts_in_flight -= 1
 
     def reset(self, source: CommandSource = CommandSource.API) -> CommandResult:
         with self._lock:
@@ -252,7 +264,16 @@ class Supervisor:
                 self._transition(RunState.FAULTED, reason, source)
 
     def finish(self, succeeded: bool, reason: str = "") -> None:
-        """The tree reached a terminal status."""
+        """The tree reached a terminal status.
+
+        An abort in flight wins: its make-safe (energy off and inhibited) runs before it takes
+        the lock to latch ``aborted``, and a tick in between sees a skill refused by that
+        inhibit and the tree fail. Finishing then would latch ``failed`` for a run the operator
+        aborted (the abort benchmark hit it about once in 600 aborts), so this waits for it.
+        """
+        deadline = time.monotonic() + ABORT_LATCH_WAIT
+        while self._aborts_in_flight and time.monotonic() < deadline:
+            time.sleep(0.0002)
         with self._lock:
             if self._state is RunState.RUNNING:
                 new = RunState.SUCCEEDED if succeeded else RunState.FAILED
