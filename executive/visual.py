@@ -36,13 +36,6 @@ from perception.tracking import BiasEstimate, BiasParams, KinematicBiasEstimator
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Offsets of each tool's tracked anchor keypoint from its control point, in the tool frame, as
-#: the twin's instruments are built (docs/sim.md); a real tool's come from its calibration.
-DEFAULT_ANCHOR_OFFSETS: dict[str, tuple[float, float, float]] = {
-    "fbf": (0.0, 0.0, 0.0),  # anchor Center is the control point
-    "pch": (0.0, -0.0026, -0.006),  # CentralScrew, behind and beside the hook
-}
-
 #: Every keypoint that is rigid in the tool frame, per tool, as the twin builds them
 #: (``sim/instruments.py``; a test keeps the two equal). The FBF's tips ride on the jaws and are
 #: left out. When the anchor is hidden (the PCH's ``CentralScrew`` faces away from the camera
@@ -64,6 +57,13 @@ DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
         "RightScrewTop": (0.0016, -0.0026, -0.0045),
         "RightScrewBottom": (0.0016, -0.0026, -0.0085),
     },
+}
+
+#: Offsets of each tool's tracked anchor keypoint from its control point, in the tool frame, as
+#: the twin's instruments are built (docs/sim.md); a real tool's come from its calibration.
+#: FBF Center is the control point; the PCH's CentralScrew sits behind and beside the hook.
+DEFAULT_ANCHOR_OFFSETS: dict[str, tuple[float, float, float]] = {
+    tool: DEFAULT_KEYPOINT_OFFSETS[tool][TIP_ANCHOR[Instrument(tool)]] for tool in ("fbf", "pch")
 }
 
 #: Best first: the state that describes an instrument seen through several keypoints.

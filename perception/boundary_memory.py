@@ -83,13 +83,15 @@ class BoundaryMemory:
         if not self.params.enabled or new.shape[0] == 0 or occluders is None:
             self._remember(new, new_px, np.full(new.shape[0], stamp))
             return MergedBoundary(new, 0)
-        keep = self._hidden(stamp, new_px, occluders)
+        # Squared pixel distances, measured (rows) to remembered (columns): used both to find
+        # what the measurement accounts for and to place what it does not.
+        d2 = ((new_px[:, None, :] - self._pixels[None, :, :]) ** 2).sum(axis=2)
+        keep = self._hidden(stamp, d2, occluders)
         if not keep.any():
             self._remember(new, new_px, np.full(new.shape[0], stamp))
             return MergedBoundary(new, 0)
         # Order: measured points keep theirs; each carried point goes where its index in the
         # previous boundary falls among the measured points' (monotone) previous indices.
-        d2 = ((new_px[:, None, :] - self._pixels[None, :, :]) ** 2).sum(axis=2)
         new_keys = np.maximum.accumulate(np.argmin(d2, axis=1))
         carried_idx = np.flatnonzero(keep)
         slots = np.searchsorted(new_keys, carried_idx, side="left")
@@ -99,7 +101,7 @@ class BoundaryMemory:
         self._remember(merged_points, merged_px, merged_at)
         return MergedBoundary(merged_points, int(carried_idx.size))
 
-    def _hidden(self, stamp: float, new_px: FloatArray, occluders: BoolArray) -> npt.NDArray[
+    def _hidden(self, stamp: float, d2: FloatArray, occluders: BoolArray) -> npt.NDArray[
             np.bool_]:
         """Which remembered points are hidden now, unaccounted for, and young enough."""
         n = self._points.shape[0]
@@ -117,8 +119,7 @@ class BoundaryMemory:
         hidden = np.zeros(n, dtype=bool)
         hidden[inside] = mask[v[inside], u[inside]] > 0
         young = stamp - self._measured_at <= self.params.max_age
-        d2 = ((self._pixels[:, None, :] - new_px[None, :, :]) ** 2).sum(axis=2)
-        unaccounted = d2.min(axis=1) > self.params.match_px**2
+        unaccounted = d2.min(axis=0) > self.params.match_px**2
         finite = np.all(np.isfinite(self._points), axis=1)
         out: npt.NDArray[np.bool_] = hidden & young & unaccounted & finite
         return out
