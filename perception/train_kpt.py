@@ -4,8 +4,8 @@ As :mod:`perception.train_seg`, this module does not know the digital twin (perc
 nothing of ours): it is given a :data:`KeypointRenderer` (``seed → [(rgb, keypoints), …]``,
 the keypoints per instrument in :data:`~perception.scene.KEYPOINTS` order, NaN where the camera
 does not see them). ``surgex train kpt`` (:mod:`sim.train_kpt_cli`) hands it the twin's
-renderer. The photometric augmentation, the input conversion and the normalisation are
-:mod:`perception.train_seg`'s.
+renderer. The training loop, the photometric augmentation, the input conversion and the
+normalisation are shared with the segmentation (:mod:`perception.training`).
 
 What is here:
 
@@ -13,10 +13,11 @@ What is here:
   full-resolution pixel-centre coordinates as one (13, 2) array per frame (FBF then PCH);
 * :func:`heatmap_targets` — Gaussian maps (σ = 1 heatmap pixel) at the heatmap resolution,
   zero for a keypoint not seen;
-* :func:`train` — one CPU thread; quality focal loss (binary cross-entropy against the soft
-  Gaussian target, modulated by ``|target − p|²``, normalised by the visible keypoints), AdamW
-  with a one-cycle schedule, random crops whose offsets are multiples of 8 (the network's
-  translation step), best epoch on the validation set;
+* :func:`train` — the shared loop (:func:`perception.training.fit`: one CPU thread, AdamW with
+  a one-cycle schedule) with quality focal loss (binary cross-entropy against the soft
+  Gaussian target, modulated by ``|target − p|²``, normalised by the visible keypoints),
+  random crops whose offsets are multiples of 8 (the network's translation step), best epoch
+  on the validation set;
 * :func:`evaluate_keypoints` — per-keypoint pixel errors, detections and false detections;
 * :func:`save_weights` — ``state_dict`` + JSON metadata.
 
@@ -25,11 +26,7 @@ Every function that uses torch imports it inside, so importing this module is ch
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
-import platform
-import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,12 +36,17 @@ import numpy as np
 import numpy.typing as npt
 
 from perception.scene import KEYPOINTS, FloatArray, Instrument, UInt8Array
-from perception.train_seg import (
+from perception.training import (
     WORKING_SIZE,
-    _normalisation,
-    _photometric,
-    _to_input,
+    IntArray,
+    LoopConfig,
+    TrainedModel,
+    Validation,
+    fit,
+    predict,
+    render_frames,
     resize_image,
+    save_training,
 )
 
 if TYPE_CHECKING:
@@ -74,8 +76,6 @@ KEYPOINT_CHANNELS: tuple[tuple[str, str], ...] = tuple(
 #: seed → frames: (H×W×3 uint8 RGB, instrument value → (K, 2) pixels, NaN where not seen).
 KeypointRenderer = Callable[[int], Sequence[tuple[UInt8Array, Mapping[str, FloatArray]]]]
 
-IntArray = npt.NDArray[np.int64]
-
 
 def stack_keypoints(keypoints: Mapping[str, npt.ArrayLike]) -> FloatArray:
     """Per-instrument (K, 2) arrays as one (13, 2) array in :data:`KEYPOINT_CHANNELS` order."""
@@ -96,7 +96,7 @@ class KeypointDataset:
     """Images at the working resolution and keypoints at the render resolution.
 
     Attributes:
-        images: N×h×w×3 uint8 RGB at :data:`~perception.train_seg.WORKING_SIZE`.
+        images: N×h×w×3 uint8 RGB at :data:`~perception.training.WORKING_SIZE`.
         keypoints: N×13×2 pixel-centre coordinates in the full-resolution image, NaN where the
             camera does not see the keypoint.
         image_size: (width, height) of the full-resolution image.
@@ -141,29 +141,25 @@ def render_dataset(
     progress: Callable[[int, int], None] | None = None,
 ) -> KeypointDataset:
     """Render ``frames`` frames from consecutive ``seeds`` (as many as needed)."""
-    images: list[UInt8Array] = []
-    keypoints: list[FloatArray] = []
-    origin: list[int] = []
     size: tuple[int, int] | None = None
-    for seed in seeds:
-        if len(images) >= frames:
-            break
-        for rgb, points in renderer(seed):
-            if len(images) >= frames:
-                break
-            rgb = np.asarray(rgb, dtype=np.uint8)
-            frame_size = (int(rgb.shape[1]), int(rgb.shape[0]))
-            if size is not None and frame_size != size:
-                raise ValueError(f"frame of size {frame_size} among frames of {size}")
-            size = frame_size
-            images.append(resize_image(rgb, working_size))
-            keypoints.append(stack_keypoints(points))
-            origin.append(seed)
-        if progress is not None:
-            progress(len(images), frames)
-    if len(images) < frames or size is None:
-        raise ValueError(f"the seeds gave {len(images)} frames, {frames} were asked for")
-    return KeypointDataset(np.stack(images), np.stack(keypoints), size,
+
+    def convert(
+        frame: tuple[UInt8Array, Mapping[str, FloatArray]],
+    ) -> tuple[UInt8Array, FloatArray]:
+        # The keypoints are in full-resolution pixels, so every frame must share one size.
+        nonlocal size
+        rgb = np.asarray(frame[0], dtype=np.uint8)
+        frame_size = (int(rgb.shape[1]), int(rgb.shape[0]))
+        if size is not None and frame_size != size:
+            raise ValueError(f"frame of size {frame_size} among frames of {size}")
+        size = frame_size
+        return resize_image(rgb, working_size), stack_keypoints(frame[1])
+
+    items, origin = render_frames(renderer, seeds, frames, convert, progress)
+    if size is None:  # no frame asked for: no size to describe the keypoints with
+        raise ValueError(f"the seeds gave {len(items)} frames, {frames} were asked for")
+    return KeypointDataset(np.stack([image for image, _ in items]),
+                           np.stack([points for _, points in items]), size,
                            np.asarray(origin, dtype=np.int64))
 
 
@@ -210,17 +206,12 @@ def predict_heatmaps(
     batch_size: int = 8,
 ) -> npt.NDArray[np.float32]:
     """N×K×h×w probabilities (sigmoid) for working-resolution images."""
-    import torch
 
-    mean_t = torch.tensor(mean).view(1, 3, 1, 1)
-    std_t = torch.tensor(std).view(1, 3, 1, 1)
-    parts: list[npt.NDArray[np.float32]] = []
-    model.eval()
-    with torch.inference_mode():
-        for start in range(0, len(images), batch_size):
-            x = (_to_input(images[start : start + batch_size]) - mean_t) / std_t
-            parts.append(model(x).sigmoid().numpy())
-    return np.concatenate(parts)
+    def probabilities(logits: torch.Tensor) -> npt.NDArray[np.float32]:
+        out: npt.NDArray[np.float32] = logits.sigmoid().numpy()
+        return out
+
+    return predict(model, images, mean, std, probabilities, batch_size)
 
 
 @dataclass(frozen=True)
@@ -303,37 +294,20 @@ def evaluate_keypoints(
 
 
 @dataclass(frozen=True)
-class KeypointTrainConfig:
+class KeypointTrainConfig(LoopConfig):
     """Hyper-parameters; the defaults are those the shipped weights were trained with."""
 
     epochs: int = 12
-    batch_size: int = 8
-    #: random crop (width, height) of the working image, multiples of 8; None = whole images
-    crop: tuple[int, int] | None = (224, 176)
-    learning_rate: float = 4e-3
-    weight_decay: float = 1e-4
-    base_channels: int = 16
     #: σ of the target Gaussians, heatmap pixels
     sigma: float = 1.0
     #: peak probability below which a keypoint is not reported (validation and metadata)
     threshold: float = 0.3
-    seed: int = 0
-    threads: int = 1
-    max_steps: int | None = None
-    max_seconds: float | None = None
 
 
 @dataclass
-class KeypointTrainReport:
+class KeypointTrainReport(TrainedModel):
     """What :func:`train` did."""
 
-    state_dict: dict[str, Any]
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
-    steps: int
-    epochs_run: int
-    best_epoch: int
-    seconds: float
     validation: dict[str, float]
     validation_median_px: dict[str, float]
     history: list[dict[str, float]] = field(default_factory=list)
@@ -370,6 +344,25 @@ def _score(summary: Mapping[str, float]) -> float:
     return summary["pck3"] - summary["false_rate"]
 
 
+#: the best epoch's validation: the summary, and the median error per keypoint
+_Detail = tuple[dict[str, float], dict[str, float]]
+
+
+def _validator(
+    data: KeypointDataset, threshold: float
+) -> Callable[[torch.nn.Module, Sequence[float], Sequence[float]], Validation[_Detail]]:
+    """Per-epoch validation for :func:`perception.training.fit`: keypoints decoded on ``data``."""
+
+    def validate(
+        model: torch.nn.Module, mean: Sequence[float], std: Sequence[float]
+    ) -> Validation[_Detail]:
+        heatmaps = predict_heatmaps(model, data.images, mean, std)
+        evaluation = evaluate_keypoints(heatmaps, data.keypoints, data.image_size, threshold)
+        summary = evaluation.summary()
+        return Validation(summary, _score(summary), (summary, evaluation.median_errors()))
+
+    return validate
+
 
 def train(
     train_set: KeypointDataset,
@@ -378,105 +371,44 @@ def train(
     log: Callable[[str], None] | None = None,
 ) -> KeypointTrainReport:
     """Train a :class:`KeypointHeatmapNet` on ``train_set``; keep the epoch best on validation."""
-    import torch
-
     from perception.models.heatmap import HEATMAP_STRIDE, KeypointHeatmapNet
 
     config = config or KeypointTrainConfig()
-    if len(train_set) == 0:
-        raise ValueError("the training set is empty")
-    torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
-    order_rng = np.random.default_rng(config.seed)
-    mean, std = _normalisation(train_set.images)
-    mean_t = torch.tensor(mean).view(1, 3, 1, 1)
-    std_t = torch.tensor(std).view(1, 3, 1, 1)
-    model = KeypointHeatmapNet(len(KEYPOINT_CHANNELS), config.base_channels)
-    optimiser = torch.optim.AdamW(
-        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+
+    def sample(
+        index: IntArray, rng: np.random.Generator
+    ) -> tuple[UInt8Array, tuple[torch.Tensor, float]]:
+        images, points = _crop(train_set, index, config.crop, rng)
+        size = (images.shape[2] // HEATMAP_STRIDE, images.shape[1] // HEATMAP_STRIDE)
+        centres = (points + 0.5) / HEATMAP_STRIDE - 0.5
+        visible = float(np.isfinite(centres).all(axis=-1).sum())
+        return images, (heatmap_targets(centres, size, config.sigma), visible)
+
+    def loss(logits: torch.Tensor, targets: tuple[torch.Tensor, float]) -> torch.Tensor:
+        return _quality_focal_loss(logits, *targets)
+
+    result = fit(
+        train_set.images,
+        config,
+        lambda: KeypointHeatmapNet(len(KEYPOINT_CHANNELS), config.base_channels),
+        sample,
+        loss,
+        (_validator(validation_set, config.threshold)
+         if validation_set is not None and len(validation_set) else None),
+        log,
     )
-    steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
-    total_steps = max(1, steps_per_epoch * config.epochs)
-    if config.max_steps is not None:
-        total_steps = min(total_steps, config.max_steps)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(
-        optimiser, max_lr=config.learning_rate, total_steps=total_steps, pct_start=0.15
-    )
-    started = time.perf_counter()
-    steps = 0
-    best_score = -math.inf
-    best_state: dict[str, Any] = {}
-    best_epoch = 0
-    best_summary: dict[str, float] = {}
-    best_medians: dict[str, float] = {}
-    history: list[dict[str, float]] = []
-    epochs_run = 0
-    for epoch in range(1, config.epochs + 1):
-        model.train()
-        order = order_rng.permutation(len(train_set))
-        running = 0.0
-        batches = 0
-        for start in range(0, len(order), config.batch_size):
-            if steps >= total_steps:
-                break
-            index = np.sort(order[start : start + config.batch_size])
-            images, points = _crop(train_set, index, config.crop, order_rng)
-            x = _photometric(_to_input(images), generator)
-            x = (x - mean_t) / std_t
-            size = (images.shape[2] // HEATMAP_STRIDE, images.shape[1] // HEATMAP_STRIDE)
-            centres = (points + 0.5) / HEATMAP_STRIDE - 0.5
-            targets = heatmap_targets(centres, size, config.sigma)
-            visible = float(np.isfinite(centres).all(axis=-1).sum())
-            loss = _quality_focal_loss(model(x), targets, visible)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimiser.step()
-            schedule.step()
-            steps += 1
-            running += float(loss.detach())
-            batches += 1
-        epochs_run = epoch
-        record: dict[str, float] = {
-            "epoch": float(epoch),
-            "loss": running / max(batches, 1),
-            "seconds": time.perf_counter() - started,
-        }
-        medians: dict[str, float] = {}
-        if validation_set is not None and len(validation_set) > 0:
-            heatmaps = predict_heatmaps(model, validation_set.images, mean, std)
-            evaluation = evaluate_keypoints(heatmaps, validation_set.keypoints,
-                                            validation_set.image_size, config.threshold)
-            summary = evaluation.summary()
-            medians = evaluation.median_errors()
-            record.update(summary)
-            score = _score(summary)
-        else:
-            summary, score = {}, float(epoch)  # no validation: keep the last epoch
-        history.append(record)
-        if log is not None:
-            shown = " ".join(f"{k}={v:.3f}" for k, v in record.items() if k != "epoch")
-            log(f"epoch {epoch}/{config.epochs} {shown}")
-        if score >= best_score:
-            best_score, best_epoch, best_summary, best_medians = score, epoch, summary, medians
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        out_of_time = (
-            config.max_seconds is not None
-            and time.perf_counter() - started > config.max_seconds
-        )
-        if steps >= total_steps or out_of_time:
-            break
+    summary, medians = ({}, {}) if result.best is None else result.best
     return KeypointTrainReport(
-        state_dict=best_state,
-        mean=mean,
-        std=std,
-        steps=steps,
-        epochs_run=epochs_run,
-        best_epoch=best_epoch,
-        seconds=time.perf_counter() - started,
-        validation=best_summary,
-        validation_median_px=best_medians,
-        history=history,
+        state_dict=result.state_dict,
+        mean=result.mean,
+        std=result.std,
+        steps=result.steps,
+        epochs_run=result.epochs_run,
+        best_epoch=result.best_epoch,
+        seconds=result.seconds,
+        validation=summary,
+        validation_median_px=medians,
+        history=result.history,
     )
 
 
@@ -488,50 +420,29 @@ def save_weights(
     working_size: tuple[int, int] = WORKING_SIZE,
 ) -> tuple[Path, Path]:
     """Write ``path`` (the state_dict) and ``path`` with ``.json`` (metadata); return both."""
-    import torch
-
     from perception.models.heatmap import HEATMAP_STRIDE
-
-    weights = Path(path)
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(report.state_dict, weights)
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
 
     def rounded(values: Mapping[str, float]) -> dict[str, float | None]:
         return {k: None if math.isnan(v) else round(v, 4) for k, v in values.items()}
 
-    metadata = {
-        "format": 1,
-        "architecture": "KeypointHeatmapNet",
-        "base_channels": config.base_channels,
-        "keypoints": {
-            instrument.value: list(KEYPOINTS[instrument]) for instrument in Instrument
+    return save_training(
+        report,
+        path,
+        config,
+        provenance,
+        description={
+            "architecture": "KeypointHeatmapNet",
+            "base_channels": config.base_channels,
+            "keypoints": {
+                instrument.value: list(KEYPOINTS[instrument]) for instrument in Instrument
+            },
+            "input_size": list(working_size),
+            "heatmap_stride": HEATMAP_STRIDE,
+            "threshold": config.threshold,
         },
-        "input_size": list(working_size),
-        "heatmap_stride": HEATMAP_STRIDE,
-        "threshold": config.threshold,
-        "input_layout": "RGB, resized with cv2.INTER_AREA, x/255 then (x - mean) / std",
-        "normalisation": {"mean": list(report.mean), "std": list(report.std)},
-        "weights_sha256": digest,
-        "training": {
-            **dict(provenance),
-            "epochs": config.epochs,
-            "epochs_run": report.epochs_run,
-            "best_epoch": report.best_epoch,
-            "steps": report.steps,
-            "batch_size": config.batch_size,
-            "crop": None if config.crop is None else list(config.crop),
-            "learning_rate": config.learning_rate,
-            "sigma": config.sigma,
-            "seed": config.seed,
-            "threads": config.threads,
-            "seconds": round(report.seconds, 1),
+        hyper_parameters={"sigma": config.sigma},
+        validation={
             "validation": rounded(report.validation),
             "validation_median_px": rounded(report.validation_median_px),
-            "torch": torch.__version__,
-            "python": platform.python_version(),
         },
-    }
-    meta_path = weights.with_suffix(".json")
-    meta_path.write_text(json.dumps(metadata, indent=2) + "\n")
-    return weights, meta_path
+    )

@@ -14,7 +14,8 @@ Augmentation happens in the twin itself, through its public API only:
 * before each frame both instruments are moved to seeded poses over the tissue (tool axis
   from the arm's RCM, random roll, random jaw opening), so they occlude tissue as in surgery.
 
-Seeds: training uses seeds ≥ 1000, validation 900–999; the tests use 0–99.
+Seeds: training uses seeds ≥ 1000, validation 900–999; the tests use 0–99. Rendering, caching,
+training and saving are the steps :mod:`sim.train_common` runs for both networks.
 
 The lead wires the command: ``train = "sim.train_cli:register_cli"`` in pyproject's
 ``surgex.commands`` entry-point group.
@@ -24,14 +25,20 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+
+from sim.train_common import (
+    TRAIN_SEED_START,
+    VALIDATION_SEEDS,
+    TwinTraining,
+    add_training_command,
+    train_on_twin,
+)
 
 if TYPE_CHECKING:
     from sim.backend import SimBackend
@@ -49,8 +56,6 @@ __all__ = [
 FloatArray = npt.NDArray[np.float64]
 UInt8Array = npt.NDArray[np.uint8]
 
-TRAIN_SEED_START = 1000
-VALIDATION_SEEDS = range(900, 1000)
 DEFAULT_WEIGHTS = (
     Path(__file__).resolve().parent.parent / "perception" / "weights" / "seg_unet.pt"
 )
@@ -177,11 +182,9 @@ def train_segmentation(
     cache: Path | None = None,
     max_minutes: float | None = None,
     max_steps: int | None = None,
-    log: Any = print,
+    log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Render, train and save; returns the metadata written beside the weights."""
-    import json
-
     from perception.train_seg import (
         SegmentationDataset,
         TrainConfig,
@@ -193,90 +196,39 @@ def train_segmentation(
     def renderer(seed: int) -> list[tuple[UInt8Array, UInt8Array]]:
         return render_twin_scene(seed, frames_per_scene)
 
-    def progress(done: int, total: int) -> None:
-        if done % 50 < frames_per_scene or done == total:
-            log(f"  rendered {done}/{total}")
-
-    def dataset(name: str, seeds: range, count: int) -> SegmentationDataset:
-        path = None if cache is None else cache / f"seg_{name}_{count}x{frames_per_scene}.npz"
-        if path is not None and path.exists():
-            log(f"{name}: {path} (cached)")
-            return SegmentationDataset.load(path)
-        started = time.perf_counter()
-        log(f"{name}: rendering {count} frames from seeds {seeds.start}…")
-        data = render_dataset(renderer, seeds, count, progress=progress)
-        log(f"{name}: {time.perf_counter() - started:.0f} s")
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            data.save(path)
-        return data
-
-    train_seeds = range(TRAIN_SEED_START, TRAIN_SEED_START + 100_000)
-    train_set = dataset("train", train_seeds, frames)
-    validation_set = (
-        dataset("validation", VALIDATION_SEEDS, validation_frames) if validation_frames else None
-    )
-    config = TrainConfig(
-        epochs=epochs,
-        max_steps=max_steps,
-        max_seconds=None if max_minutes is None else 60.0 * max_minutes,
-    )
-    report = train(train_set, validation_set, config, log=log)
-    used = sorted({int(s) for s in train_set.seeds})
-    provenance = {
-        "data": "digital twin renders (sim.train_cli.render_twin_scene), 640x512",
-        "frames": frames,
-        "frames_per_scene": frames_per_scene,
-        "train_seeds": [used[0], used[-1]],
-        "validation_frames": validation_frames,
-        "validation_seeds": (
-            [] if validation_set is None
-            else [int(validation_set.seeds.min()), int(validation_set.seeds.max())]
+    spec = TwinTraining(
+        command="seg",
+        data="digital twin renders (sim.train_cli.render_twin_scene), 640x512",
+        load=SegmentationDataset.load,
+        render=lambda seeds, count, progress: render_dataset(
+            renderer, seeds, count, progress=progress
         ),
-        "command": f"surgex train seg --frames {frames} --epochs {epochs}",
-    }
-    weights, meta_path = save_weights(report, out, config, provenance)
-    log(f"wrote {weights} ({weights.stat().st_size / 1024:.0f} KiB) and {meta_path}")
-    metadata: dict[str, Any] = json.loads(meta_path.read_text())
-    return metadata
-
-
-def _train_seg(args: argparse.Namespace) -> int:
-    # Mesa's llvmpipe renders with one thread per core by default; the build machines are
-    # shared, so the renders use one, as the training does (torch.set_num_threads(1)).
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    train_segmentation(
-        frames=args.frames,
-        epochs=args.epochs,
-        out=args.out,
-        validation_frames=args.val_frames,
-        frames_per_scene=args.frames_per_scene,
-        cache=args.cache,
-        max_minutes=args.max_minutes,
-        max_steps=args.max_steps,
-        log=lambda line: print(line, file=sys.stderr, flush=True),
+        configure=lambda epochs, max_steps, max_seconds: TrainConfig(
+            epochs=epochs, max_steps=max_steps, max_seconds=max_seconds
+        ),
+        train=train,
+        save=save_weights,
+        progress_every=50,
     )
-    return 0
+    return train_on_twin(spec, frames, epochs, out, validation_frames, frames_per_scene, cache,
+                         max_minutes, max_steps, log)
 
 
 def register_cli(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``train`` with its ``seg`` subcommand to an argparse subparsers object."""
     parser = subparsers.add_parser("train", help="train the builtin perception networks")
     commands = parser.add_subparsers(dest="train_command", required=True)
-    seg = commands.add_parser(
-        "seg", help="train the segmentation network on renders of the digital twin"
+    add_training_command(
+        commands,
+        "seg",
+        "train the segmentation network on renders of the digital twin",
+        train_segmentation,
+        frames=640,
+        epochs=14,
+        out=DEFAULT_WEIGHTS,
+        validation_frames=48,
+        frames_per_scene=2,
     )
-    seg.add_argument("--frames", type=int, default=640, help="training frames (seeds ≥ 1000)")
-    seg.add_argument("--epochs", type=int, default=14)
-    seg.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help="weights file (.pt)")
-    seg.add_argument(
-        "--val-frames", type=int, default=48, help="validation frames (seeds 900–999)"
-    )
-    seg.add_argument("--frames-per-scene", type=int, default=2)
-    seg.add_argument("--cache", type=Path, default=None, help="keep rendered data sets here")
-    seg.add_argument("--max-minutes", type=float, default=None, help="training time limit")
-    seg.add_argument("--max-steps", type=int, default=None, help="optimiser step limit")
-    seg.set_defaults(func=_train_seg)
     from sim.train_kpt_cli import register_kpt  # the keypoint network's own subcommand
 
     register_kpt(commands)

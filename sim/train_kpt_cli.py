@@ -24,24 +24,23 @@ keypoints are seen in few frames (CentralScrew, the tip anchor, in ≈ 8 %):
 With both, CentralScrew is seen in 26 % of the training frames; StartHook and CentralHook in
 0.0 and 0.2 % (the hook hides them), so the network practically never reports them.
 
-Seeds: training ≥ 1000, validation 900–999, tests 0–99.
-
-The lead hooks the command into ``surgex train`` (:func:`sim.train_cli.register_cli`) with one
-line after the ``seg`` subcommand: ``register_kpt(commands)``.
+Seeds: training ≥ 1000, validation 900–999, tests 0–99. Rendering, caching, training and
+saving are the steps :mod:`sim.train_common` runs for both networks; ``surgex train``
+(:func:`sim.train_cli.register_cli`) adds this subcommand with :func:`register_kpt`.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
-import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+
+from sim.train_common import TwinTraining, add_training_command, train_on_twin
 
 if TYPE_CHECKING:
     from sim.backend import SimBackend
@@ -185,11 +184,9 @@ def train_keypoints(
     cache: Path | None = None,
     max_minutes: float | None = None,
     max_steps: int | None = None,
-    log: Any = print,
+    log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Render, train and save; returns the metadata written beside the weights."""
-    import json
-
     from perception.train_kpt import (
         KeypointDataset,
         KeypointTrainConfig,
@@ -197,91 +194,39 @@ def train_keypoints(
         save_weights,
         train,
     )
-    from sim.train_cli import TRAIN_SEED_START, VALIDATION_SEEDS
 
     def renderer(seed: int) -> list[tuple[UInt8Array, dict[str, FloatArray]]]:
         return render_keypoint_scene(seed, frames_per_scene)
 
-    def progress(done: int, total: int) -> None:
-        if done % 100 < frames_per_scene or done == total:
-            log(f"  rendered {done}/{total}")
-
-    def dataset(name: str, seeds: range, count: int) -> KeypointDataset:
-        path = None if cache is None else cache / f"kpt_{name}_{count}x{frames_per_scene}.npz"
-        if path is not None and path.exists():
-            log(f"{name}: {path} (cached)")
-            return KeypointDataset.load(path)
-        started = time.perf_counter()
-        log(f"{name}: rendering {count} frames from seeds {seeds.start}…")
-        data = render_dataset(renderer, seeds, count, progress=progress)
-        log(f"{name}: {time.perf_counter() - started:.0f} s")
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            data.save(path)
-        return data
-
-    train_seeds = range(TRAIN_SEED_START, TRAIN_SEED_START + 100_000)
-    train_set = dataset("train", train_seeds, frames)
-    validation_set = (
-        dataset("validation", VALIDATION_SEEDS, validation_frames) if validation_frames else None
-    )
-    config = KeypointTrainConfig(
-        epochs=epochs,
-        max_steps=max_steps,
-        max_seconds=None if max_minutes is None else 60.0 * max_minutes,
-    )
-    report = train(train_set, validation_set, config, log=log)
-    used = sorted({int(s) for s in train_set.seeds})
-    provenance = {
-        "data": "digital twin renders (sim.train_kpt_cli.render_keypoint_scene), 640x512",
-        "frames": frames,
-        "frames_per_scene": frames_per_scene,
-        "facing_probability": FACING_PROBABILITY,
-        "train_seeds": [used[0], used[-1]],
-        "validation_frames": validation_frames,
-        "validation_seeds": (
-            [] if validation_set is None
-            else [int(validation_set.seeds.min()), int(validation_set.seeds.max())]
+    spec = TwinTraining(
+        command="kpt",
+        data="digital twin renders (sim.train_kpt_cli.render_keypoint_scene), 640x512",
+        load=KeypointDataset.load,
+        render=lambda seeds, count, progress: render_dataset(
+            renderer, seeds, count, progress=progress
         ),
-        "command": f"surgex train kpt --frames {frames} --epochs {epochs}",
-    }
-    weights, meta_path = save_weights(report, out, config, provenance)
-    log(f"wrote {weights} ({weights.stat().st_size / 1024:.0f} KiB) and {meta_path}")
-    metadata: dict[str, Any] = json.loads(meta_path.read_text())
-    return metadata
-
-
-def _train_kpt(args: argparse.Namespace) -> int:
-    # One Mesa thread, as ``surgex train seg``: the build machines are shared.
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    train_keypoints(
-        frames=args.frames,
-        epochs=args.epochs,
-        out=args.out,
-        validation_frames=args.val_frames,
-        frames_per_scene=args.frames_per_scene,
-        cache=args.cache,
-        max_minutes=args.max_minutes,
-        max_steps=args.max_steps,
-        log=lambda line: print(line, file=sys.stderr, flush=True),
+        configure=lambda epochs, max_steps, max_seconds: KeypointTrainConfig(
+            epochs=epochs, max_steps=max_steps, max_seconds=max_seconds
+        ),
+        train=train,
+        save=save_weights,
+        progress_every=100,
+        provenance={"facing_probability": FACING_PROBABILITY},
     )
-    return 0
+    return train_on_twin(spec, frames, epochs, out, validation_frames, frames_per_scene, cache,
+                         max_minutes, max_steps, log)
 
 
 def register_kpt(train_subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``kpt`` subcommand to ``surgex train``'s subparsers object."""
-    kpt = train_subparsers.add_parser(
-        "kpt", help="train the keypoint heatmap network on renders of the digital twin"
+    return add_training_command(
+        train_subparsers,
+        "kpt",
+        "train the keypoint heatmap network on renders of the digital twin",
+        train_keypoints,
+        frames=1200,
+        epochs=12,
+        out=DEFAULT_KPT_WEIGHTS,
+        validation_frames=64,
+        frames_per_scene=4,
     )
-    kpt.add_argument("--frames", type=int, default=1200, help="training frames (seeds ≥ 1000)")
-    kpt.add_argument("--epochs", type=int, default=12)
-    kpt.add_argument("--out", type=Path, default=DEFAULT_KPT_WEIGHTS, help="weights file (.pt)")
-    kpt.add_argument(
-        "--val-frames", type=int, default=64, help="validation frames (seeds 900–999)"
-    )
-    kpt.add_argument("--frames-per-scene", type=int, default=4)
-    kpt.add_argument("--cache", type=Path, default=None, help="keep rendered data sets here")
-    kpt.add_argument("--max-minutes", type=float, default=None, help="training time limit")
-    kpt.add_argument("--max-steps", type=int, default=None, help="optimiser step limit")
-    kpt.set_defaults(func=_train_kpt)
-    return kpt  # type: ignore[no-any-return]
