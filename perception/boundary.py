@@ -77,6 +77,8 @@ __all__ = [
 IntArray = npt.NDArray[np.int64]
 _Array = TypeVar("_Array", bound=np.ndarray[Any, Any])
 
+_BED = 3  # liver-bed code in the adjacency rays' pixel coding
+
 _EMPTY3 = np.zeros((0, 3))
 _EMPTY2 = np.zeros((0, 2), dtype=np.int64)
 
@@ -145,6 +147,16 @@ class BoundaryParams(BaseModel):
     )
     grasp_fraction: float = Field(0.5, ge=0.0, le=1.0)
     grasp_offset: float = Field(0.0, description="along the grasping direction (-normal), m")
+    liver_bed_ends: Literal["trim", "keep"] = Field(
+        "trim",
+        description="trim: the boundary ends where the liver bed begins (the gallbladder's edge "
+        "beside the bed it was dissected from is free); keep: bed counts as liver throughout",
+    )
+    min_attached_run: float = Field(
+        0.003, gt=0.0,
+        description="with liver_bed_ends=trim, the boundary spans the stretches beside liver at "
+        "least this long (m); shorter ones beyond the bed are the free edge around a tip",
+    )
 
 
 @dataclass(frozen=True)
@@ -164,6 +176,8 @@ class BoundaryResult:
         contour_points: full-resolution contour pixels of the gallbladder.
         adjacent_points: contour pixels that passed the 3D adjacency test (both sides).
         occluded_points: contour pixels hidden by an instrument (neither boundary nor free).
+        bed_trimmed_points: boundary points beside liver bed at the interface's ends, dropped
+            (``BoundaryParams.liver_bed_ends``).
         cloud_valid_fraction: fraction of (sampled) gallbladder pixels with a finite point.
         quality: OK, DEGRADED (see ``notes``) or NONE (see ``error``).
         error: why there is no boundary, or ``None``.
@@ -182,6 +196,7 @@ class BoundaryResult:
     contour_points: int = 0
     adjacent_points: int = 0
     occluded_points: int = 0
+    bed_trimmed_points: int = 0
     cloud_valid_fraction: float = 0.0
     quality: BoundaryQuality = BoundaryQuality.NONE
     error: str | None = None
@@ -354,8 +369,9 @@ def _extract(
                                       skeleton_pixels)
     if metres_per_px is None:
         return replace(partial, error="no valid 3D points on the gallbladder contour")
-    adjacent, hidden = _adjacent_to_liver(
-        contour, contour_xyz, contour_valid, attached_to, occluder if occluded else None, cloud,
+    adjacent, hidden, on_bed = _adjacent_to_liver(
+        contour, contour_xyz, contour_valid, attached_to, occluder if occluded else None,
+        bed_mask if params.liver_bed_ends == "trim" and bool(bed_mask.any()) else None, cloud,
         metres_per_px, params,
     )
     n_adjacent = int(np.count_nonzero(adjacent))
@@ -409,10 +425,18 @@ def _extract(
     # 6. Clockwise order starting after the largest gap.
     kept = _start_after_largest_gap(kept, visible_before)
     kept = _between_end_corners(kept, contour, metres_per_px, params)
+    kept, n_bed = _trim_bed_ends(kept, on_bed, contour, metres_per_px,
+                                 params.min_attached_run)
+    if kept.size == 0:
+        return replace(
+            partial, bed_trimmed_points=n_bed,
+            error="the gallbladder's contour lies only beside liver bed: no attachment left",
+        )
     boundary_pixels = contour[kept]
     boundary_points = contour_xyz[kept]
     partial = replace(
-        partial, boundary_points=boundary_points, boundary_pixels=boundary_pixels, side=side
+        partial, boundary_points=boundary_points, boundary_pixels=boundary_pixels, side=side,
+        bed_trimmed_points=n_bed,
     )
     if boundary_points.shape[0] < params.min_boundary_points:
         notes.append(
@@ -626,11 +650,15 @@ def _adjacent_to_liver(
     contour_valid: BoolArray,
     attached_to: BoolArray,
     occluder: BoolArray | None,
+    bed: BoolArray | None,
     cloud: npt.NDArray[np.floating],
     metres_per_px: float,
     params: BoundaryParams,
-) -> tuple[BoolArray, BoolArray]:
+) -> tuple[BoolArray, BoolArray, BoolArray]:
     """Contour pixels whose outward rays reach liver/liver bed within the 3D distance.
+
+    Third return value: adjacent pixels whose nearest hit is liver bed (all False when ``bed``
+    is None, i.e. when bed is not told apart from liver).
 
     Also returns the contour pixels hidden by an instrument (``occluder``): those on or next
     to instrument pixels and those whose normal ray runs into an instrument before any liver
@@ -659,18 +687,23 @@ def _adjacent_to_liver(
         touching = near_occluder[contour[:, 1], contour[:, 0]] > 0
     window = np.ascontiguousarray(~attached_to[v0:v1, u0:u1]).view(np.uint8)
     if window.all():
-        return np.zeros(n, dtype=bool), touching
+        return np.zeros(n, dtype=bool), touching, np.zeros(n, dtype=bool)
     to_liver = cv2.distanceTransform(window, cv2.DIST_L2, cv2.DIST_MASK_3)
     near = to_liver[contour[:, 1] - v0, contour[:, 0] - u0] <= reach
     candidates = np.nonzero(contour_valid & near)[0]
     base = contour[candidates].astype(np.float64)
     origin_xyz = contour_xyz[candidates]
     nrm = normal[candidates]
-    # 1: liver or liver bed, 2: instrument (a ray stops there, blocked), 0: anything else.
+    # 1: liver or liver bed, 2: instrument (a ray stops there, blocked), 3: liver bed when it
+    # is told apart, 0: anything else.
     code: npt.NDArray[np.uint8] | None = None
-    if occluder is not None:
-        code = np.asarray(attached_to.view(np.uint8) | (occluder.view(np.uint8) << 1),
-                          dtype=np.uint8)
+    if occluder is not None or bed is not None:
+        code = attached_to.view(np.uint8).copy()
+        if occluder is not None:
+            code |= np.left_shift(occluder.view(np.uint8), 1, dtype=np.uint8)
+        if bed is not None:
+            code[bed & attached_to] = _BED
+    on_bed_candidates = np.zeros(candidates.size, dtype=bool)
     flat_mask = attached_to.reshape(-1) if code is None else code.reshape(-1)
     flat_cloud = cloud.reshape(-1, 3)
     best = np.full(candidates.size, np.inf)
@@ -689,10 +722,12 @@ def _adjacent_to_liver(
         for steps in (np.arange(0, short + 1.0), np.arange(short + 1.0, reach + 1.0)):
             if pending.size == 0 or steps.size == 0:
                 break
-            found, blocked = _nearest_hit_distance(
+            found, blocked, found_bed = _nearest_hit_distance(
                 base[pending], du[pending], dv[pending], origin_xyz[pending], steps,
                 flat_mask, flat_cloud, w, h,
             )
+            closer = found < best[pending]
+            on_bed_candidates[pending[closer]] = found_bed[closer]
             best[pending] = np.minimum(best[pending], found)
             if angle == 0.0:
                 blocked_normal[pending[blocked]] = True
@@ -702,7 +737,10 @@ def _adjacent_to_liver(
     hidden = touching.copy()
     hidden[candidates[blocked_normal]] = True
     hidden &= ~adjacent
-    return adjacent, hidden
+    on_bed = np.zeros(n, dtype=bool)
+    on_bed[candidates] = on_bed_candidates
+    on_bed &= adjacent
+    return adjacent, hidden, on_bed
 
 
 def _nearest_hit_distance(
@@ -715,12 +753,12 @@ def _nearest_hit_distance(
     flat_cloud: npt.NDArray[np.floating],
     w: int,
     h: int,
-) -> tuple[FloatArray, BoolArray]:
+) -> tuple[FloatArray, BoolArray, BoolArray]:
     """3D distance from each ray's origin to the first liver pixels along it (inf: none).
 
-    ``flat_mask``: bool (liver or not), or uint8 coding pixels 1 (liver), 2 (instrument) or 0;
-    a ray whose first coded pixel is an instrument is *blocked*: distance inf, second return
-    value True.
+    ``flat_mask``: bool (liver or not), or uint8 coding pixels 1 (liver), 2 (instrument),
+    3 (liver bed) or 0; a ray whose first coded pixel is an instrument is *blocked*: distance
+    inf, second return value True. Third: the first hit is liver bed.
     """
     u = np.rint(base[:, 0:1] + du[:, None] * steps).astype(np.intp)
     v = np.rint(base[:, 1:2] + dv[:, None] * steps).astype(np.intp)
@@ -732,13 +770,15 @@ def _nearest_hit_distance(
         first = np.argmax(hit, axis=1)
         has_hit = hit[rows, first]
         blocked = np.zeros(base.shape[0], dtype=bool)
+        first_bed = np.zeros(base.shape[0], dtype=bool)
     else:
         coded = np.where(inside, flat_mask[flat], 0)
         first = np.argmax(coded > 0, axis=1)
         first_code = coded[rows, first]
         blocked = first_code == 2
-        has_hit = first_code == 1
-        hit = coded == 1
+        first_bed = first_code == _BED
+        has_hit = (first_code == 1) | first_bed
+        hit = (coded == 1) | (coded == _BED)
     best = np.full(base.shape[0], np.inf)
     last = steps.size - 1
     # The first few liver pixels along the ray: the very first sits on a mask edge, where
@@ -751,7 +791,7 @@ def _nearest_hit_distance(
         idx = rows[ok]
         distance = np.linalg.norm(flat_cloud[flat[idx, j[ok]]] - origin_xyz[idx], axis=1)
         best[idx] = np.minimum(best[idx], np.where(np.isfinite(distance), distance, np.inf))
-    return best, blocked
+    return best, blocked, first_bed & np.isfinite(best)
 
 
 def _skeleton_axis(
@@ -840,6 +880,36 @@ def _split_two_sided_runs(
         cuts = np.nonzero(right[1:] != right[:-1])[0] + 1
         out.extend(piece for piece in np.split(run, cuts) if piece.size)
     return out
+
+
+def _trim_bed_ends(
+    kept: IntArray, on_bed: BoolArray, contour: IntArray, metres_per_px: float, min_run: float
+) -> tuple[IntArray, int]:
+    """Drop the ends of the boundary that lie beside liver bed.
+
+    Liver bed shows where the gallbladder has been dissected off: the stretch of its edge that
+    lies beside bed at either end of the interface is a free edge, and counting it bends the
+    boundary (twin seed 12: a 5 mm free stretch past the first attachment read 0.71 mm of
+    deviation for 0.39 mm true) and sends rounds back over tissue already cut. The boundary runs
+    from the first to the last stretch beside liver at least ``min_run`` long: a shorter one
+    beyond the bed is the free edge wrapping the organ's tip past the bed, not attachment. Bed
+    *between* such stretches stays: the interface runs on past it. Lengths are measured along
+    the image contour (at the organ's scale), not in 3D: around a tip the free edge climbs off
+    the liver, and its 3D length would pass a short stretch off as a long one.
+    """
+    if not on_bed[kept].any():
+        return kept, 0
+    liver = ~on_bed[kept]
+    pixels = contour[kept].astype(np.float64)
+    step = np.concatenate(([0.0], np.linalg.norm(np.diff(pixels, axis=0), axis=1))) * metres_per_px
+    edges = np.diff(np.concatenate(([0], liver.view(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # [start, end)
+    long_enough = [(a, b) for a, b in zip(starts, ends, strict=True)
+                   if float(step[a + 1:b].sum()) >= min_run]
+    if not long_enough:
+        return kept[:0], int(kept.size)
+    trimmed = kept[long_enough[0][0]: long_enough[-1][1]]
+    return trimmed, int(kept.size - trimmed.size)
 
 
 def _start_after_largest_gap(indices: IntArray, visible_before: IntArray) -> IntArray:

@@ -35,7 +35,9 @@ class SyntheticScene:
     liver: BoolArray = field(repr=False)
     liver_bed: BoolArray = field(repr=False)
     cloud: FloatArray = field(repr=False)
-    interface: FloatArray = field(repr=False)  # (P, 3) true attached interface, ≤ 0.1 mm apart
+    interface: FloatArray = field(repr=False)  # (P, 3) true interface, ≤ 0.1 mm apart
+    # (Q, 3) the part of it still attached: without the stretch beside the liver-bed band
+    attached_interface: FloatArray = field(repr=False)
     attach_dir: FloatArray = field(repr=False)  # (2,) image direction from the axis to the liver
     centre_px: FloatArray = field(repr=False)  # (2,) ellipse centre in the image
     parameters: str = ""
@@ -125,13 +127,17 @@ def make_scene(
     ix, iy = _rays(iu, iv)
     iz = surface_depth(ix, iy, depth, tilt, curvature)
     interface = np.stack((ix * iz, iy * iz, iz), axis=1)
+    # The bed band marks the upper half as dissected: the gallbladder's edge there is free.
+    still_attached = (interface_px - c) @ major >= 0.0 if bed_band_px > 0 else np.ones(
+        interface.shape[0], dtype=bool)
     parameters = (
         f"centre={centre}, semi_axes={semi_axes}, angle_deg={angle_deg}, attach={attach}, "
         f"shape={shape!r}, depth={depth}, tilt={tilt}, curvature={curvature}, bulge={bulge}, "
         f"free_side={free_side!r}, lift={lift}, bed_band_px={bed_band_px}"
     )
     return SyntheticScene(
-        gallbladder, liver, liver_bed, cloud, interface, attach_dir, c, parameters
+        gallbladder, liver, liver_bed, cloud, interface, interface[still_attached], attach_dir, c,
+        parameters,
     )
 
 

@@ -99,8 +99,8 @@ def test_boundary_covers_the_true_interface_with_sub_millimetre_error(
 ) -> None:
     result = _extract(scene)
     assert result.ok, result.error
-    assert coverage(result.boundary_points, scene.interface, tolerance=0.003) >= 0.9
-    assert mean_error(result.boundary_points, scene.interface) <= 0.001
+    assert coverage(result.boundary_points, scene.attached_interface, tolerance=0.003) >= 0.9
+    assert mean_error(result.boundary_points, scene.attached_interface) <= 0.001
     assert np.isfinite(result.boundary_points).all()
 
 
@@ -135,17 +135,49 @@ def test_curved_interface_has_the_known_deviation(scene: SyntheticScene) -> None
     # Background on the free side, for the reason given in the straight-interface test.
     result = _extract(scene)
     assert result.ok, result.error
-    expected = _expected_deviation(scene.interface)
+    expected = _expected_deviation(scene.attached_interface)
     assert result.deviation_mean is not None
     assert abs(result.deviation_mean - expected) <= 0.1 * expected + 0.0001
 
 
-def test_liver_bed_counts_as_liver() -> None:
+def test_the_edge_beside_liver_bed_at_an_end_of_the_interface_is_not_boundary() -> None:
+    """Bed shows where the gallbladder was dissected off: its edge there is free."""
+    scene = make_scene(bed_band_px=10)
+    result = _extract(scene)
+    assert result.ok, result.error
+    assert result.bed_trimmed_points > 0
+    assert coverage(result.boundary_points, scene.attached_interface, tolerance=0.001) >= 0.95
+    assert mean_error(result.boundary_points, scene.attached_interface) <= 0.001
+    dissected = scene.interface[~np.isin(scene.interface, scene.attached_interface).all(axis=1)]
+    assert coverage(dissected, result.boundary_points, tolerance=0.003) <= 0.2
+
+
+def test_with_bed_ends_kept_liver_bed_counts_as_liver() -> None:
+    scene = make_scene(bed_band_px=10)
+    kept = _extract(scene, liver_bed_ends="keep")
+    assert kept.ok, kept.error
+    assert kept.bed_trimmed_points == 0
+    assert coverage(kept.boundary_points, scene.interface) >= 0.9
+
+
+def test_bed_between_attached_stretches_stays_in_the_boundary() -> None:
+    """A stretch cut in the middle: the interface runs on past it, so nothing is trimmed."""
+    scene = make_scene(angle_deg=90.0)  # the interface runs along v
+    rows = np.arange(scene.liver.shape[0])[:, None]
+    middle = scene.liver & (np.abs(rows - scene.centre_px[1]) < 12)
+    result = extract_boundary(scene.gallbladder, scene.liver & ~middle, middle, scene.cloud)
+    assert result.ok, result.error
+    assert result.bed_trimmed_points == 0
+    assert coverage(result.boundary_points, scene.interface) >= 0.9
+
+
+def test_a_gallbladder_beside_nothing_but_liver_bed_has_no_boundary() -> None:
     scene = make_scene(bed_band_px=10)
     only_bed = extract_boundary(scene.gallbladder, np.zeros_like(scene.liver),
                                 scene.liver_bed | scene.liver, scene.cloud)
-    assert only_bed.ok
-    assert coverage(only_bed.boundary_points, scene.interface) >= 0.9
+    _assert_no_result(only_bed)
+    assert "liver bed" in str(only_bed.error)
+    assert only_bed.bed_trimmed_points > 0
 
 
 def test_occluding_free_edge_is_not_boundary() -> None:
@@ -203,7 +235,9 @@ def test_rigid_motion_moves_boundary_skeleton_frame_and_grasp_with_the_scene(
 def test_surface_frame_is_right_handed_faces_the_camera_and_points_to_the_boundary(
     scene: SyntheticScene,
 ) -> None:
-    result = _extract(scene)
+    # The whole arc beside liver or bed: half an elliptical rim (bed ends trimmed) has a chord
+    # oblique to the organ, which is geometry, not an error of the frame.
+    result = _extract(scene, liver_bed_ends="keep")
     frame = result.surface_frame
     assert frame is not None
     np.testing.assert_allclose(frame.axes.T @ frame.axes, np.eye(3), atol=1e-9)
@@ -220,7 +254,7 @@ def test_surface_frame_is_right_handed_faces_the_camera_and_points_to_the_bounda
 @SETTINGS
 @given(scenes())
 def test_boundary_is_ordered_clockwise_from_the_centre(scene: SyntheticScene) -> None:
-    result = _extract(scene)
+    result = _extract(scene, liver_bed_ends="keep")  # the whole arc: it spans 0.8 π
     uv = result.boundary_pixels.astype(np.float64)
     # Image coordinates have v down, so an increasing atan2(v, u) is clockwise on the screen.
     angle = np.unwrap(np.arctan2(uv[:, 1] - scene.centre_px[1], uv[:, 0] - scene.centre_px[0]))
@@ -230,10 +264,11 @@ def test_boundary_is_ordered_clockwise_from_the_centre(scene: SyntheticScene) ->
     steps = np.linalg.norm(np.diff(result.boundary_points, axis=0), axis=1)
     assert (steps <= BoundaryParams().merge_gap).all()
     # It starts at one end of the interface and ends at the other (points within the 5 mm
-    # adjacency of the end may extend past it).
+    # adjacency of the end may extend past it; 5 mm from the liver pixel a ray hits, which lies
+    # a little beyond the rim's end point: 5.08 mm at 60 deg with liver all round).
     ends = np.linalg.norm(result.boundary_points[[0, -1]][:, None] - scene.interface[[0, -1]],
                           axis=2)
-    assert ends.min(axis=1).max() <= BoundaryParams().adjacency_distance
+    assert ends.min(axis=1).max() <= 1.1 * BoundaryParams().adjacency_distance
 
 
 @SETTINGS

@@ -21,6 +21,7 @@ def _shaft(scene: SyntheticScene, u0: float, u1: float, lift: float = 0.02) -> t
         liver_bed=scene.liver_bed & ~band,
         cloud=cloud,
         interface=scene.interface,
+        attached_interface=scene.attached_interface,
         attach_dir=scene.attach_dir,
         centre_px=scene.centre_px,
         parameters=scene.parameters,

@@ -96,14 +96,10 @@ def test_boundary_lies_on_the_true_interface_where_it_is_attached(
         assert f.boundary_median <= 0.001, f
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "with the end-corner test the tails round the sac's ends are gone (mean 0.94-4.04 -> "
-    "0.97-1.30 mm on seeds 0-9, coverage 0.99-1.00), but the floor is the flex's 0.8 mm vertex "
-    "radius (median 0.80-0.81 mm) and the twin's precut fundus attachment leaves one released "
-    "grid segment (~7 mm, lying on the liver beside its liver-bed patch) inside the run: "
-    "geometrically it is attached, and liver bed next to the sac means 'attached' elsewhere "
-    "(paper, synthetic scenes), so no principled test removes it; seeds 3, 4 are below 1 mm, "
-    "0 and 7 at 1.00, the others 1.02-1.30 mm"))
+# Mean 0.68-0.91 mm on seeds 0-9 (2026-12-17). The floor is the flex's 0.8 mm vertex radius
+# (median 0.80-0.81 mm). It was 0.97-1.30 mm while the precut fundus stretch, the free edge
+# beside its liver-bed patch, counted as boundary; the extractor now ends the boundary where the
+# bed begins (BoundaryParams.liver_bed_ends).
 def test_boundary_mean_error_within_1mm(figures: list[SeedFigures]) -> None:
     for f in figures:
         assert f.boundary_mean <= 0.001, f
