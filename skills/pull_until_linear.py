@@ -19,6 +19,15 @@ deviation of the boundary is below 0.5 mm". Here:
   twin draws bows up to 5 mm; seed 3 reads 3.0–3.4 mm before the pull: every Scene was an
   "outlier" and not one step was taken), so a tree for such anatomy sets ``outlier`` above
   any real bow and catches spikes by the jump;
+* with ``accept_deviation`` set, a pull that passes its best without reaching
+  ``max_deviation`` goes back to it: when ``overshoot_steps`` consecutive steps read more than
+  ``overshoot`` above the lowest deviation seen (further pulling bends the boundary again), or
+  when the next step would exceed ``max_total``, the forceps returns to the pull distance of that
+  lowest reading and the skill succeeds if the median of ``settle_frames`` new Scenes there is
+  below ``accept_deviation`` (and fails, saying so, if not). Tissue does not always straighten
+  to the paper's 0.5 mm: in the twin the deviation bottoms out at 0.4-1 mm on many seeds and
+  rises past the bottom as the tension bows the boundary the other way; a pull that goes on to
+  its cap leaves it worse than at its best. ``None`` (the default) keeps the paper's rule;
 * FAILURE when the next step would exceed ``max_total`` (DESIGN §8.6: the pull is capped),
   when the grasp is lost or the tissue tears (the same observable: the jaw closes fully with no
   effort, :func:`skills.jaw.grasp_lost`), when the boundary is missing from
@@ -40,7 +49,7 @@ from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field
 
 from executive.geometry import Pose
-from executive.skill import Skill
+from executive.skill import ArmHandle, Skill
 from executive.tree.units import Angle, Duration, Length, Speed
 from skills.frames import ToolAxis, tool_axis
 from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
@@ -61,6 +70,14 @@ class PullUntilLinearParams(BaseModel):
         default=None, gt=0,
         description="deviations this far from the recent median: skipped (None: off)")
     outlier_window: int = Field(default=5, ge=3, le=30)
+    accept_deviation: Length | None = Field(
+        default=None, gt=0,
+        description="past its best without reaching max_deviation: return there and accept "
+                    "below this (None: off, the paper's rule)")
+    overshoot: Length = Field(default=0.0003, gt=0,
+                              description="a step this far above the best seen is past it")
+    overshoot_steps: int = Field(default=2, ge=1, le=10,
+                                 description="consecutive steps past the best: go back")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
     tolerance: Length = Field(default=0.0003, gt=0, description="a step counts as reached")
     boundary_lost_frames: int = Field(default=3, ge=1)
@@ -92,6 +109,11 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         self._outliers = 0
         self._deviations: list[float] = []
         self._recent: deque[float] = deque(maxlen=self.params.outlier_window)
+        self._best: tuple[float, float] | None = None  # (deviation, pulled) of the lowest step
+        self._past_best = 0
+        self._returning = False
+        self._at_best: list[float] = []
+        self._return_why = ""
 
     def on_tick(self) -> Status:
         arm = self.arm(self.params.arm)
@@ -135,6 +157,8 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
             self._good = 0
             return Status.RUNNING  # a perception outlier: no step for it
         self._deviations.append(deviation)
+        if self._returning:
+            return self._judge_return(deviation)
         if deviation < self.params.max_deviation:
             self._good += 1
             if self._good >= self.params.settle_frames:
@@ -145,7 +169,19 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
                 )
             return Status.RUNNING
         self._good = 0
-        if self._pulled + self.params.step > self.params.max_total + 1e-9:
+        if self._best is None or deviation < self._best[0]:
+            self._best = (deviation, self._pulled)
+            self._past_best = 0
+        elif deviation > self._best[0] + self.params.overshoot:
+            self._past_best += 1
+        else:
+            self._past_best = 0
+        at_cap = self._pulled + self.params.step > self.params.max_total + 1e-9
+        if self.params.accept_deviation is not None and self._best[0] < (
+            self.params.accept_deviation
+        ) and (at_cap or self._past_best >= self.params.overshoot_steps):
+            return self._return_to_best(arm, "cap reached" if at_cap else "past its best")
+        if at_cap:
             return self.fail(
                 f"max_total {self.params.max_total * 1e3:.1f} mm reached with deviation "
                 f"{deviation * 1e3:.2f} mm ≥ {self.params.max_deviation * 1e3:.2f} mm "
@@ -159,6 +195,36 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         self._moving = True
         arm.servo_cp(goal, max_speed=self.params.speed)
         return Status.RUNNING
+
+    def _return_to_best(self, arm: ArmHandle, why: str) -> Status:
+        assert self._best is not None
+        self._returning = True
+        self._return_why = why
+        self._pulled = self._best[1]
+        goal = Pose(self._start.position + self._direction * self._pulled, self._start.rotation)
+        arm.driver.check_target(goal)
+        self._goal = goal
+        self._moving = True
+        arm.servo_cp(goal, max_speed=self.params.speed)
+        return Status.RUNNING
+
+    def _judge_return(self, deviation: float) -> Status:
+        """At the best pull distance again: accept on the median of ``settle_frames`` Scenes."""
+        assert self._best is not None
+        assert self.params.accept_deviation is not None
+        self._at_best.append(deviation)
+        if len(self._at_best) < self.params.settle_frames:
+            return Status.RUNNING
+        median = float(np.median(self._at_best))
+        said = (f"{self._return_why}, back at the best pull {self._best[1] * 1e3:.1f} mm "
+                f"(lowest {self._best[0] * 1e3:.2f} mm there; median now {median * 1e3:.2f} mm "
+                f"over {len(self._at_best)} Scenes)")
+        if median < self.params.accept_deviation:
+            return self.succeed(
+                f"boundary accepted: {said} < {self.params.accept_deviation * 1e3:.2f} mm; "
+                f"{self.params.max_deviation * 1e3:.2f} mm not reached after {self._summary()}")
+        return self.fail(f"{said} ≥ {self.params.accept_deviation * 1e3:.2f} mm after "
+                         f"{self._summary()}")
 
     def _summary(self) -> str:
         seen = (f"min {min(self._deviations) * 1e3:.2f} mm, last "

@@ -125,3 +125,11 @@ root:
                   # perception spikes caught as jumps from the recent median instead.
                   outlier: 6 mm
                   outlier_jump: 1.5 mm
+                  # Not every boundary straightens to 0.5 mm: in the twin the deviation bottoms
+                  # out at 0.4-1 mm on many seeds, then rises as the pull goes on. Past its best
+                  # (two steps 0.3 mm above it) or at the cap, the forceps goes back to the best
+                  # pull and accepts it below 1 mm, the re-tension threshold of the rounds, which
+                  # follow the boundary online and do not need it straight. The event says so.
+                  accept_deviation: 1 mm
+                  overshoot: 0.3 mm
+                  overshoot_steps: 2

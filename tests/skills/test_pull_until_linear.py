@@ -169,3 +169,63 @@ def test_the_jump_test_still_skips_a_spike() -> None:
     two = run(holding(one_skill_tree("pull_until_linear", {**JUMP, "settle_frames": 2}),
                       LiveScenes(spiky)))
     assert two.state is RunState.SUCCEEDED
+
+
+# Twin (seeds 10-19): the deviation bottoms out at 0.4-1 mm and rises again as the pull goes on,
+# so a pull run to its cap ended worse than at its best, and failed.
+def v_shaped(bottom: float, at: float) -> Callable[[float], float]:
+    """Straightens 0.3 mm per mm down to ``bottom`` at ``at`` metres, then bends back."""
+    return lambda pulled: bottom + 0.3 * abs(pulled - at)
+
+
+ACCEPT = {**PULL, "accept_deviation": "1 mm", "overshoot": "0.3 mm", "overshoot_steps": 2}
+
+
+def test_past_its_best_the_pull_returns_there_and_accepts_below_accept_deviation() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", ACCEPT),
+                      LiveScenes(tissue(v_shaped(0.0008, 0.004)))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert abs(START_Z - camera_tip(rig, "psm2")[2] - 0.004) < 1e-4  # back at the bottom
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("boundary accepted: past its best, back at the best pull 4.0 mm")
+    assert "0.50 mm not reached" in detail
+    # It went at least overshoot_steps steps past the bottom before it came back.
+    deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
+    assert deepest >= 0.006 - 1e-6
+
+
+def test_at_the_cap_the_pull_returns_to_its_best_too() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", {**ACCEPT, "max_total": "5 mm"}),
+                      LiveScenes(tissue(v_shaped(0.0007, 0.0045)))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert end_of(rig)["detail"].startswith("boundary accepted: cap reached, back at the best pull")
+
+
+def test_a_best_above_accept_deviation_still_fails_at_the_cap() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", {**ACCEPT, "max_total": "5 mm"}),
+                      LiveScenes(tissue(v_shaped(0.0012, 0.003)))))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("max_total 5.0 mm reached")
+
+
+def test_a_return_that_no_longer_reads_below_accept_deviation_fails() -> None:
+    """Tissue with memory: after the overshoot the bottom is not there any more."""
+    overshot = {"done": False}
+
+    def hysteresis(pulled: float) -> float:
+        if pulled >= 0.006 - 1e-6:
+            overshot["done"] = True
+        return 0.0015 if overshot["done"] else v_shaped(0.0008, 0.004)(pulled)
+
+    rig = run(holding(one_skill_tree("pull_until_linear", ACCEPT), LiveScenes(tissue(hysteresis))))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert "back at the best pull 4.0 mm" in detail
+    assert "median now 1.50 mm" in detail
+
+
+def test_without_accept_deviation_the_papers_rule_pulls_to_the_cap() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", {**PULL, "max_total": "8 mm"}),
+                      LiveScenes(tissue(v_shaped(0.0008, 0.004)))))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("max_total 8.0 mm reached")
