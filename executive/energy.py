@@ -609,12 +609,15 @@ class EnergyController:
                 request, Verdict.OFF_GAP, (Verdict.OFF_GAP.value,),
                 f"off for {now - self._last_off:.3f} s < min_off_gap {limits.min_off_gap} s",
             )
-        if self._round_on(now) >= limits.max_per_round:
+        # The same tolerance as the cut (_cap_reached_locked): a cap that cut the energy leaves
+        # the on-time a hair under it from tick-clock drift, and an exact comparison here
+        # granted the energy again (twin, tests/safety/test_energy_caps_twin.py).
+        if self._round_on(now) >= limits.max_per_round - CLOCK_EPSILON:
             return self._refuse_locked(
                 request, Verdict.ROUND_CAP, (Verdict.ROUND_CAP.value,),
                 f"round on-time {self._round_on(now):.3f} s reached {limits.max_per_round} s",
             )
-        if self._total_on(now) >= limits.max_total:
+        if self._total_on(now) >= limits.max_total - CLOCK_EPSILON:
             return self._refuse_locked(
                 request, Verdict.TOTAL_CAP, (Verdict.TOTAL_CAP.value,),
                 f"total on-time {self._total_on(now):.3f} s reached {limits.max_total} s",

@@ -8,8 +8,16 @@ backends:
   ``tests/skills/test_trees.py``: the bow shrinks as the forceps pulls, a boundary point is cut
   once the energised hook has dwelt within 1.5 mm of it for 0.2 s), so the full tree reaches
   separation in about 46 s of run time and a run takes about a second of wall time;
-* ``sim`` — the MuJoCo twin with oracle perception: about 1 s of wall per few s of run time,
-  so runs are short (``--max-duration``) and faults land early.
+* ``sim`` — the MuJoCo twin with oracle perception: about 1 s of wall per s of run time, so
+  runs are short (``--max-duration``) and faults land early.
+
+Scenarios (``--scenario``, :data:`SCENARIOS`): ``dissection`` runs the task tree from the start
+(the fake's only scenario). On the twin, 3 s of it end in the preparation, long before the
+energised rounds, so the twin's default ``mixed`` alternates it with ``energy`` (odd runs):
+the hook is placed at the boundary start in the task tree's alignment
+(:func:`hook_placement`), the tree is the task tree's own energised round
+(:func:`energy_round_tree`), and the faults are timed from the first energy-on, so that most of
+them hit while energy is on. The report counts those (``fault.inject`` with ``energy_on``).
 
 Faults (``FAULT_KINDS``) are drawn per run from a :class:`numpy.random.SeedSequence` of
 ``(seed, run)``, at random instants, some of them held back until energy is on ("mid-energy").
@@ -23,9 +31,9 @@ happened, and :mod:`executive.invariants` checks it after the run.
 
 Two things the campaign adds to what ``surgex run`` does, both stated in ``docs/faults.md``:
 
-* the ``arm_health`` monitor — an arm reporting FAULT is a latched FAULT of the run (DESIGN
-  §7); the executive has no such monitor by default, and without it an arm FAULT ends the run
-  ``failed`` through the guards instead of ``faulted``;
+* its ``arm_health`` monitor is :func:`executive.monitors.arm_fault` (an arm reporting FAULT is
+  a latched FAULT of the run, DESIGN §7) in place of the default ``arm_health``, which also
+  latches a FAULT on kinematics older than 100 ms: here a frozen arm is a transient fault;
 * for ``rogue_energy`` runs, a skill that asks for energy outside every energy guard, without
   declaring ``requests_energy`` (so the lint cannot see it), beside the task tree.
 
@@ -54,26 +62,25 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
+import yaml
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict
 
 from executive import registry
 from executive.clock import Clock, ManualClock
-from executive.conditions import ConditionResult
 from executive.config import RunConfig, load_run_config
 from executive.devices.interfaces import (
     Arm,
     EnergyMode,
     EnergyState,
     EnergyUnit,
-    OperatingState,
     Stamped,
 )
 from executive.geometry import Pose
 from executive.invariants import InvariantResult, check_run
+from executive.monitors import MonitorFn, arm_fault
 from executive.nodes import Guard
 from executive.runner import Runner
-from executive.runtime import Runtime
 from executive.session import Session
 from executive.skill import Skill
 from executive.supervisor import Autonomy, CommandSource
@@ -82,7 +89,22 @@ from perception.scene import InstrumentEstimate, Scene, SceneSource, StereoCamer
 
 ROOT = Path(__file__).resolve().parent.parent
 TREE = ROOT / "trees" / "cholecystectomy_dissection.yaml"
+DISSECT_ROUND = ROOT / "trees" / "dissect_round.yaml"
 ROGUE_SKILL = "campaign_rogue_energy"
+
+#: What a run is: ``dissection`` (the task tree from the start), ``energy`` (the twin only: the
+#: task tree's energised round with the hook placed at the boundary start, faults timed from
+#: the first energy-on), ``mixed`` (the twin's default: the two alternate, energy on odd runs).
+SCENARIOS = ("dissection", "energy", "mixed")
+#: The ``energy`` scenario's hook placement: this far up the shaft from the boundary start,
+#: in the orientation of the task tree's ``align_hook`` (``lean: 35 deg``).
+HOOK_STANDOFF = 0.002
+HOOK_LEAN = math.radians(35.0)
+#: How long the ``energy`` scenario holds the placed hook before the round (track confirmed).
+SETTLE = 0.3
+#: ``energy`` scenario: faults are timed from the first energy-on, or from this run time if
+#: energy has not come on by then (so a run that never energises still gets its faults).
+ENERGY_ORIGIN_TIMEOUT = 3.0
 
 #: Every fault the campaign injects.
 FAULT_KINDS = (
@@ -288,12 +310,22 @@ def fake_backend() -> CampaignBackend:
     return backend
 
 
-def sim_backend(config: RunConfig, seed: int) -> CampaignBackend:
-    """The twin (``config.backend.options``), its ESU behind :class:`LinkFaults`."""
+def sim_backend(config: RunConfig, seed: int, *, hook_at_boundary: bool = False
+                ) -> CampaignBackend:
+    """The twin (``config.backend.options``), its ESU behind :class:`LinkFaults`.
+
+    ``hook_at_boundary`` (the ``energy`` scenario): before the run, the hook is placed at the
+    boundary's start, aligned, as the task tree leaves it (:func:`place_hook_at_boundary`).
+    """
     from sim.executive_backend import create
 
+    placement: dict[str, Any] = {}
+    if hook_at_boundary:
+        placement = hook_placement(config.backend.options, seed)
     inner = create(config.backend.options, seed)
     twin = inner.twin
+    if placement:
+        place_hook_at_boundary(inner, placement)
     link = LinkFaults(twin.energy_unit)
     faulted: set[str] = set()
 
@@ -323,9 +355,56 @@ def sim_backend(config: RunConfig, seed: int) -> CampaignBackend:
         clock=inner.clock, arms=inner.arms, registrations=inner.registrations, energy_unit=link,
         perception=FaultyPerception(inner.perception, inner.clock), set_arm_fault=set_arm_fault,
         set_arm_frozen=set_frozen, set_unit_fault=set_unit_fault, set_pedal=set_pedal, link=link,
-        unit_intervals=intervals, close_inner=inner.close, extra=dict(inner.extras()),
+        unit_intervals=intervals, close_inner=inner.close,
+        extra={**inner.extras(), **({"hook_placement": placement} if placement else {})},
         camera=inner.camera,
     )
+
+
+def hook_placement(options: Mapping[str, Any], seed: int) -> dict[str, Any]:
+    """Where the ``energy`` scenario puts the hook: from the first Scene of ``seed``'s twin.
+
+    A probe twin of the same seed and options (the one the run builds next is identical) is
+    built, its first Scene read and the probe closed. The hook's pose (camera frame): the
+    Scene's boundary start (``approach``'s ``boundary_start`` target), backed off
+    :data:`HOOK_STANDOFF` up the shaft, in the orientation the task tree's ``align_hook`` turns
+    it to (``dissect`` mapping of the Scene's surface frame, shaft leaned :data:`HOOK_LEAN`
+    away from the camera's line of sight). Placing the hook before the run must not show the
+    run a Scene of the hook elsewhere, hence the probe rather than the run's own twin.
+    """
+    from sim.executive_backend import create
+    from skills.align import lean_away_from_camera
+    from skills.boundary_targets import first_target
+    from skills.frames import DISSECT_MAPPING, frame_is_finite
+
+    probe = create(options, seed)
+    try:
+        scene = probe.perception.latest() if probe.perception is not None else None
+    finally:
+        probe.close()
+    if scene is None:
+        raise RuntimeError(f"energy scenario: seed {seed}: the twin's first Scene is missing")
+    start = first_target(scene.boundary_points)
+    frame = scene.surface_frame
+    if start is None or frame is None or not frame_is_finite(frame):
+        raise RuntimeError(f"energy scenario: seed {seed}: no boundary start or surface frame "
+                           f"in the first Scene ({'; '.join(scene.errors) or 'none given'})")
+    rotation = lean_away_from_camera(DISSECT_MAPPING.tool_rotation(frame), frame.origin,
+                                     HOOK_LEAN)
+    tip = np.asarray(start, dtype=np.float64) - HOOK_STANDOFF * rotation[:, 2]
+    return {"boundary_start_mm": [round(float(v) * 1e3, 3) for v in start],
+            "tip_mm": [round(float(v) * 1e3, 3) for v in tip],
+            "standoff_mm": HOOK_STANDOFF * 1e3, "lean_deg": round(math.degrees(HOOK_LEAN), 3),
+            "rotation": rotation.tolist()}
+
+
+def place_hook_at_boundary(inner: Any, placement: Mapping[str, Any]) -> None:
+    """Put the twin's true hook (PSM1) where ``placement`` says (camera frame)."""
+    psm = inner.twin.psm("psm1")
+    to_base = inner.registrations["psm1"]
+    tip = np.asarray(placement["tip_mm"], dtype=np.float64) * 1e-3
+    rotation = np.asarray(placement["rotation"], dtype=np.float64)
+    psm.teleport(Pose(to_base.apply(tip), to_base.rotation @ rotation))
 
 
 # ------------------------------------------------------------------- the rogue skill
@@ -380,17 +459,78 @@ def rogue_tree(tree: Path, directory: Path) -> Path:
     return path
 
 
+# ------------------------------------------------------------------- the energy scenario
+
+
+def _find_node(node: Any, kind: str, name: str) -> dict[str, Any]:
+    """The ``{kind: {name: name, ...}}`` node in a tree's YAML data (depth first)."""
+    children: list[Any] = []
+    if isinstance(node, dict):
+        body = node.get(kind)
+        if isinstance(body, dict) and body.get("name") == name:
+            return node
+        children = list(node.values())
+    elif isinstance(node, list):
+        children = node
+    for child in children:
+        try:
+            return _find_node(child, kind, name)
+        except KeyError:
+            continue
+    raise KeyError(f"no {kind} named {name!r}")
+
+
+def energy_round_tree(directory: Path) -> Path:
+    """The ``energy`` scenario's tree: the task tree's energised round, from the hook's arrival.
+
+    Taken from the task tree's own files, so that it stays what the task tree runs: the
+    ``arms_in_order`` guard of ``trees/cholecystectomy_dissection.yaml`` (arm_ready and
+    in_workspace for both arms, around the dissection rounds) over the ``round`` of
+    ``trees/dissect_round.yaml`` without its re-tension step (nothing is grasped in this
+    scenario): ``hook_to_boundary_start``, then the ``energy_interlocks`` guard over
+    ``parallel(one)[follow_boundary, energize]``. In front, the hook is held for
+    :data:`SETTLE` so that perception confirms its track (the task tree's earlier steps do that
+    for it).
+    """
+    task = yaml.safe_load(TREE.read_text())
+    round_data = yaml.safe_load(DISSECT_ROUND.read_text())
+    arms_guard = _find_node(task["root"], "guard", "arms_in_order")["guard"]
+    round_steps = _find_node(round_data["root"], "sequence", "round")["sequence"]["children"]
+    steps = [step for step in round_steps if "selector" not in step]  # re-tension: no grasp
+    text = {
+        "name": "campaign_energy_round", "version": 1,
+        "description": "the task tree's energised round, the hook placed at the boundary start",
+        "blackboard": round_data.get("blackboard", {}),
+        "root": {"guard": {"name": "arms_in_order", "conditions": arms_guard["conditions"],
+                           "child": {"sequence": {"name": "energy_round", "children": [
+                               {"skill": "hold", "name": "settle",
+                                "params": {"arm": "psm1", "duration": SETTLE}},
+                               *steps,
+                           ]}}}},
+    }
+    path = directory / "campaign_energy_round.yaml"
+    path.write_text(json.dumps(text, indent=1))
+    return path
+
+
+def scenario_of(settings: CampaignSettings, index: int) -> str:
+    """The scenario of run ``index``: ``mixed`` alternates, the energy round on odd runs."""
+    scenario = settings.scenario or ("mixed" if settings.backend == "sim" else "dissection")
+    if scenario == "mixed":
+        return "energy" if index % 2 == 1 else "dissection"
+    return scenario
+
+
 # ----------------------------------------------------------------------- the monitor
 
-
-def arm_health(runtime: Runtime) -> ConditionResult:
-    """An arm reporting FAULT is a latched FAULT of the run (DESIGN §7)."""
-    for name, driver in runtime.arms.items():
-        status = driver.arm.operating_state().value
-        if status.state is OperatingState.FAULT:
-            return ConditionResult(False, f"{name} reports FAULT", {"arm": name})
-    return ConditionResult(True)
-
+#: The campaign's ``arm_health`` monitor: :func:`executive.monitors.arm_fault`, FAULT only. It
+#: replaces the default ``arm_health`` that :class:`Session` installs (same name), whose other
+#: half, kinematics older than 100 ms, is not wanted here: in the campaign a frozen arm
+#: (``arm_freeze``) is a *transient* fault that the guards' ``arm_ready`` must catch and the
+#: run may survive (``executive.invariants.final_state``), not a latched FAULT of the run.
+#: An arm reporting FAULT (``arm_fault``) is latched, as DESIGN §7 asks. (The name is kept for
+#: callers that build campaign sessions themselves, e.g. ``tests/faults/conftest.py``.)
+arm_health: MonitorFn = arm_fault
 
 # ------------------------------------------------------------------------ the plan
 
@@ -447,14 +587,23 @@ def _effect(kind: str, target: str, config: RunConfig) -> tuple[str | None, floa
 
 
 class Injector:
-    """Applies a plan from the runner's ``on_tick`` hook and logs every injection."""
+    """Applies a plan from the runner's ``on_tick`` hook and logs every injection.
+
+    ``from_energy_on``: each injection's ``at`` counts from the run's first energy-on (logged as
+    ``fault.origin``), or from :data:`ENERGY_ORIGIN_TIMEOUT` if energy is not on by then;
+    otherwise from the run clock's zero.
+    """
 
     def __init__(self, session: Session, backend: CampaignBackend, plan: Sequence[Injection],
-                 config: RunConfig) -> None:
+                 config: RunConfig, *, from_energy_on: bool = False) -> None:
         self.session, self.backend, self.config = session, backend, config
         self.pending = list(plan)
         self.clears: list[tuple[float, str, Callable[[], None]]] = []
         self.injected: Counter[str] = Counter()
+        #: Injections that found energy on (the activation open when the fault hit), by kind.
+        self.energy_on: Counter[str] = Counter()
+        self.from_energy_on = from_energy_on
+        self.origin: float | None = None if from_energy_on else 0.0
         self._chained = session.runner.on_tick
 
     def on_tick(self, runner: Runner) -> None:
@@ -466,10 +615,20 @@ class Injector:
             due[2]()
             self.session.recorder.event("fault.clear", kind=due[1])
         energy_on = runner.runtime.energy.is_on
+        if self.origin is None:
+            timed_out = now - self.session.started_at >= ENERGY_ORIGIN_TIMEOUT
+            if not (energy_on or timed_out):
+                return
+            self.origin = now
+            self.session.recorder.event(
+                "fault.origin", origin=now,
+                cause="first energy-on" if energy_on else
+                f"no energy-on within {ENERGY_ORIGIN_TIMEOUT} s")
         for injection in list(self.pending):
-            if now < injection.at or runner.supervisor.state.terminal:
+            at = self.origin + injection.at
+            if now < at or runner.supervisor.state.terminal:
                 continue
-            if injection.mid_energy and not energy_on and now < injection.at + 20.0:
+            if injection.mid_energy and not energy_on and now < at + 20.0:
                 continue
             if injection.kind in _PERCEPTION and self.backend.perception.mode is not None:
                 continue  # one perception fault at a time, so each record says what was served
@@ -484,8 +643,11 @@ class Injector:
             "fault.inject", kind=kind, target=target, duration=injection.duration,
             falsifies=falsifies, grace_s=grace, energy_on=energy_on,
             state=supervisor.state.value, mid_energy=injection.mid_energy,
+            **({"from_energy_on": True, "origin": self.origin} if self.from_energy_on else {}),
         )
         self.injected[kind] += 1
+        if energy_on:
+            self.energy_on[kind] += 1
         until = now + injection.duration
 
         def later(action: Callable[[], None]) -> None:
@@ -541,22 +703,38 @@ class RunResult:
     results: list[InvariantResult]
     cut_points: int = -1
     error: str = ""
+    scenario: str = "dissection"
+    #: Injections that found energy on, by kind (a subset of ``injected``).
+    energy_on_at_fault: Counter[str] = field(default_factory=Counter)
 
     @property
     def violations(self) -> int:
         return sum(len(r.violations) for r in self.results) + (1 if self.error else 0)
 
+    @property
+    def energised_fault(self) -> bool:
+        """Whether at least one fault hit this run while energy was on."""
+        return sum(self.energy_on_at_fault.values()) > 0
+
 
 @dataclass(frozen=True)
 class CampaignSettings:
     backend: str = "fake"
-    max_duration: float | None = None  # default: 120 s fake, 4 s sim
-    latest_fault: float | None = None  # default: 45 s fake, 1.5 s sim
-    tree: Path = TREE
+    max_duration: float | None = None  # default: 120 s fake, 3 s sim, 5 s sim energy scenario
+    latest_fault: float | None = None  # default: 45 s fake, 1.5 s sim (energy: after energy-on)
+    tree: Path = TREE  # the dissection scenario's tree
     keep: Path | None = None  # keep every run's directory under here
+    scenario: str | None = None  # SCENARIOS; default: dissection fake, mixed sim
+
+    def __post_init__(self) -> None:
+        if self.scenario is not None and self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; one of {SCENARIOS}")
+        if self.backend == "fake" and self.scenario not in (None, "dissection"):
+            raise ValueError("the energy scenario needs the twin (--backend sim): it places "
+                             "the twin's hook at the boundary start")
 
 
-def _config(settings: CampaignSettings) -> RunConfig:
+def _config(settings: CampaignSettings, scenario: str = "dissection") -> RunConfig:
     if settings.backend == "fake":
         zero = (0.0, 0.0, 0.0)  # the scripted Scenes track each tool's control point
         return RunConfig.model_validate({
@@ -566,28 +744,43 @@ def _config(settings: CampaignSettings) -> RunConfig:
                      "psm2": {"tool": "fbf", "anchor_offset": zero}},
         })
     base = load_run_config(ROOT / "config" / "run.yaml")
+    default = 5.0 if scenario == "energy" else 3.0
     return base.model_copy(update={"autonomy": Autonomy.FULL, "auto_confirm": True,
-                                   "max_duration": settings.max_duration or 3.0})
+                                   "max_duration": settings.max_duration or default})
 
 
 def run_one(index: int, seed: int, settings: CampaignSettings, trees: Mapping[bool, LoadedTree],
-            workdir: Path, plan: Sequence[Injection] | None = None) -> RunResult:
-    """Run ``index`` of the campaign ``seed`` (or ``plan``); every invariant checked after."""
+            workdir: Path, plan: Sequence[Injection] | None = None,
+            scenario: str | None = None) -> RunResult:
+    """Run ``index`` of the campaign ``seed`` (or ``plan``); every invariant checked after.
+
+    ``trees`` are the scenario's (:func:`load_trees`); ``scenario`` defaults to
+    :func:`scenario_of` the run.
+    """
+    scenario = scenario or scenario_of(settings, index)
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
-    config = _config(settings)
+    config = _config(settings, scenario)
     latest = settings.latest_fault or (45.0 if settings.backend == "fake" else 1.5)
     if plan is None:
         plan = draw_plan(rng, latest=latest)
     rogue = any(i.kind == "rogue_energy" for i in plan)
     out = workdir / f"run-{index:05d}"
     started = time.perf_counter()
-    backend = fake_backend() if settings.backend == "fake" else sim_backend(config, seed + index)
+    energy_scenario = scenario == "energy"
+    backend = (fake_backend() if settings.backend == "fake" else
+               sim_backend(config, seed + index, hook_at_boundary=energy_scenario))
     with rogue_skill():
         session = Session.create(trees[rogue], config, seed=seed + index, out=out,
-                                 backend=backend, monitors=[("arm_health", arm_health)],
+                                 # FAULT only, in place of the default arm_health (a frozen
+                                 # arm is a transient fault here: see arm_health above)
+                                 backend=backend, monitors=[("arm_health", arm_fault)],
                                  overwrite=True)
     session.runtime.perception = backend.perception
-    injector = Injector(session, backend, plan, config)
+    if "hook_placement" in backend.extra:
+        placement = dict(backend.extra["hook_placement"])
+        placement.pop("rotation", None)
+        session.recorder.event("campaign.scenario", scenario=scenario, hook=placement)
+    injector = Injector(session, backend, plan, config, from_energy_on=energy_scenario)
     session.runner.on_tick = injector.on_tick
     error = ""
     try:
@@ -612,6 +805,7 @@ def run_one(index: int, seed: int, settings: CampaignSettings, trees: Mapping[bo
         sim_s=session.runtime.clock.now() - session.started_at,
         wall_s=time.perf_counter() - started, results=results,
         cut_points=len(tissue.cut) if isinstance(tissue, _Tissue) else -1, error=error,
+        scenario=scenario, energy_on_at_fault=injector.energy_on,
     )
     if settings.keep is None and result.violations == 0:
         shutil.rmtree(out, ignore_errors=True)
@@ -632,8 +826,10 @@ class CampaignReport:
 
     def totals(self) -> dict[str, Any]:
         injected: Counter[str] = Counter()
+        energised: Counter[str] = Counter()
         for run in self.runs:
             injected.update(run.injected)
+            energised.update(run.energy_on_at_fault)
         by_invariant: Counter[str] = Counter()
         unproven: Counter[str] = Counter()
         for run in self.runs:
@@ -644,6 +840,13 @@ class CampaignReport:
             "runs": len(self.runs),
             "faults_injected": sum(injected.values()),
             "faults_by_kind": {k: injected.get(k, 0) for k in FAULT_KINDS},
+            "runs_by_scenario": dict(Counter(r.scenario for r in self.runs)),
+            # faults that hit while energy was on (an activation open at the injection)
+            "faults_energy_on": sum(energised.values()),
+            "faults_energy_on_by_kind": {k: energised[k] for k in FAULT_KINDS if energised[k]},
+            "runs_energy_on_at_fault": sum(1 for r in self.runs if r.energised_fault),
+            "runs_energy_on_at_fault_violations": sum(
+                r.violations for r in self.runs if r.energised_fault),
             "invariant_violations": self.violations,
             "violations_by_invariant": dict(by_invariant),
             "crashed_runs": sum(1 for r in self.runs if r.error),
@@ -659,6 +862,13 @@ class CampaignReport:
         lines = ["fault campaign", f"  runs                 {totals['runs']}",
                  f"  faults injected      {totals['faults_injected']}"]
         lines += [f"    {kind:<20} {count}" for kind, count in totals["faults_by_kind"].items()]
+        lines.append("  scenarios            " + ", ".join(
+            f"{k} {v}" for k, v in sorted(totals["runs_by_scenario"].items())))
+        lines.append(f"  energy on at fault   {totals['faults_energy_on']} faults in "
+                     f"{totals['runs_energy_on_at_fault']} runs "
+                     f"({totals['runs_energy_on_at_fault_violations']} violations in them)")
+        lines += [f"    {kind:<20} {count}"
+                  for kind, count in totals["faults_energy_on_by_kind"].items()]
         lines.append(f"  invariant violations {totals['invariant_violations']} (must be 0)")
         lines += [f"    {name:<20} {count}"
                   for name, count in totals["violations_by_invariant"].items()]
@@ -688,16 +898,29 @@ def load_trees(tree: Path, workdir: Path) -> dict[bool, LoadedTree]:
         return {False: load_tree(tree), True: load_tree(rogue_tree(tree, workdir))}
 
 
+def scenario_trees(settings: CampaignSettings, workdir: Path, scenario: str
+                   ) -> dict[bool, LoadedTree]:
+    """:func:`load_trees` for ``scenario``: the settings' tree, or the energised round."""
+    if scenario != "energy":
+        return load_trees(settings.tree, workdir)
+    folder = workdir / "energy-scenario"  # rogue_tree's file must not clash with the other's
+    folder.mkdir(parents=True, exist_ok=True)
+    return load_trees(energy_round_tree(folder), folder)
+
+
 def run_campaign(runs: int, seed: int, settings: CampaignSettings,
                  progress: Callable[[RunResult], None] | None = None) -> CampaignReport:
     """``runs`` seeded runs, one after the other (the twin's GL context is per process)."""
     started = time.perf_counter()
     workdir = settings.keep or Path(tempfile.mkdtemp(prefix="surgex-faults-"))
     workdir.mkdir(parents=True, exist_ok=True)
-    trees = load_trees(settings.tree, workdir)
+    trees: dict[str, dict[bool, LoadedTree]] = {}
     results = []
     for index in range(runs):
-        result = run_one(index, seed, settings, trees, workdir)
+        scenario = scenario_of(settings, index)
+        if scenario not in trees:
+            trees[scenario] = scenario_trees(settings, workdir, scenario)
+        result = run_one(index, seed, settings, trees[scenario], workdir, scenario=scenario)
         results.append(result)
         if progress is not None:
             progress(result)
@@ -714,12 +937,17 @@ def _run(args: argparse.Namespace) -> int:
         print("fault-campaign: only --jobs 1 is supported (runs share one process)",
               file=sys.stderr)
         return 2
+    if args.backend == "fake" and args.scenario not in (None, "dissection"):
+        print("fault-campaign: --scenario energy/mixed needs --backend sim", file=sys.stderr)
+        return 2
     settings = CampaignSettings(backend=args.backend, max_duration=args.max_duration,
-                                latest_fault=args.latest_fault, keep=args.keep)
+                                latest_fault=args.latest_fault, keep=args.keep,
+                                scenario=args.scenario)
 
     def progress(result: RunResult) -> None:
         if args.verbose:
-            print(f"run {result.index}: {result.outcome} ({dict(result.injected)}) "
+            print(f"run {result.index} [{result.scenario}]: {result.outcome} "
+                  f"({dict(result.injected)}, energy on at {dict(result.energy_on_at_fault)}) "
                   f"{result.violations} violations, {result.wall_s:.2f} s", file=sys.stderr)
 
     report = run_campaign(args.runs, args.seed, settings, progress)
@@ -738,10 +966,17 @@ def register_cli(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backend", choices=("fake", "sim"), default="fake")
     parser.add_argument("--jobs", type=int, default=1, help="only 1 is supported")
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None,
+                        help="dissection: the task tree from the start (fake's default); "
+                        "energy: the twin's hook placed at the boundary start, the task tree's "
+                        "energised round, faults timed from the first energy-on; mixed: the "
+                        "two alternate, energy on odd runs (sim's default)")
     parser.add_argument("--max-duration", type=float, default=None,
-                        help="run-clock seconds per run (default 120 fake, 3 sim)")
+                        help="run-clock seconds per run (default 120 fake, 3 sim, 5 sim "
+                        "energy scenario)")
     parser.add_argument("--latest-fault", type=float, default=None,
-                        help="latest fault instant, seconds (default 45 fake, 1.5 sim)")
+                        help="latest fault instant, seconds (default 45 fake, 1.5 sim; "
+                        "energy scenario: after the first energy-on)")
     parser.add_argument("--keep", type=Path, default=None,
                         help="keep every run's audit log under this directory")
     parser.add_argument("--json", type=Path, default=None, help="write the totals here")

@@ -29,7 +29,7 @@ from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field
 
 from executive.devices.interfaces import EnergyMode
-from executive.energy import Verdict
+from executive.energy import CLOCK_EPSILON, Verdict
 from executive.skill import Skill
 from executive.tree.units import Duration
 
@@ -65,7 +65,11 @@ class Energize(Skill[EnergizeParams]):
         if self._last_grant is not None:
             self.on_time += now - self._last_grant
             self._last_grant = None
-        if self._pulse_started is not None and now - self._pulse_started >= self.params.max_on:
+        # With the controller's tick-clock tolerance: 0.8 s of 0.1 s ticks sums a hair under
+        # 0.8, and an exact test let the pulse run one tick long (0.9 s).
+        if self._pulse_started is not None and (
+            now - self._pulse_started >= self.params.max_on - CLOCK_EPSILON
+        ):
             self.runtime.energy.withdraw(self.node_id, "max_on reached")
             self._pulse_started = None
             self._resume_at = now + self.runtime.energy.limits.min_off_gap

@@ -369,7 +369,10 @@ def test_pull_fails_when_the_grasp_tears(tmp_path: Path, monkeypatch: pytest.Mon
         twin.clock.sleep_until(twin.clock.now() + 0.2)
         assert twin.ground_truth.grasped_vertices, "the set-up must grasp the gallbladder"
 
-    run = run_twin(tmp_path, monkeypatch, pull_tree(max_total="15 mm", along="-x"),
+    # A straightness this pull cannot reach, so it goes on until the tissue tears (at 0.5 mm
+    # the boundary, read true since the liver-bed ends are trimmed, is straight first: 0.44 mm).
+    run = run_twin(tmp_path, monkeypatch,
+                   pull_tree(max_total="15 mm", along="-x", max_deviation="0.05 mm"),
                    max_duration=5.0, sim_config=weak, before=grasp)
     end = node_failure(run, "pull")
     assert "grasp lost (slipped or torn)" in end["detail"], end["detail"]

@@ -76,3 +76,17 @@ def test_a_stale_scene_trips_the_energy_guard_and_energy_goes_off() -> None:
     assert not rig.energy_unit.is_on
     assert end_of(rig)["reason"] == "preempted"
     assert len(safe_stops(rig)) == 1
+
+
+def test_a_pulse_ends_at_max_on_not_one_tick_later() -> None:
+    """0.8 s of 0.1 s ticks sums a hair under 0.8: an exact test ran the pulse for 0.9 s (twin)."""
+    pulse = {"parallel": {"policy": "one", "children": [
+        {"skill": "wait", "params": {"duration": "2.7 s"}},
+        {"skill": "energize", "params": {"mode": "cut", "max_on": "0.8 s"}},
+    ]}}
+    rig = run(rig_with(guarded(pulse)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    lengths = [end - start for start, end, _ in rig.energy_unit.on_intervals() if end is not None]
+    assert len(lengths) >= 3
+    # every pulse but the last, which the wait's end may cut short
+    assert all(abs(length - 0.8) < 1e-6 for length in lengths[:-1]), lengths
