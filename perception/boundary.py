@@ -42,8 +42,9 @@ Pipeline and the reasons behind each step:
    the arc length each point stands for, so that 8-connected pixel steps (1 or √2 apart) do not
    bias it. ``deviation_max`` is the largest unweighted distance.
 9. **Grasp point**: the surface point nearest to the point ``grasp_fraction`` of the way from the
-   skeleton's centre to the nearest boundary point, moved ``grasp_offset`` along the grasping
-   direction (into the surface, ``-normal``).
+   skeleton to the boundary, moved ``grasp_offset`` along the grasping direction (into the
+   surface, ``-normal``). By default from the skeleton point level with the boundary's middle to
+   that middle (``grasp_toward``, see :func:`_grasp_line`).
 
 :func:`extract_boundary_naive` runs the same pipeline on the full frame without crop or
 downsampling; it is the baseline of ``benchmarks/bench_boundary.py``.
@@ -146,6 +147,11 @@ class BoundaryParams(BaseModel):
         0.05, ge=0.0, le=1.0, description="this much of the contour occluded: DEGRADED, noted"
     )
     grasp_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    grasp_toward: Literal["middle", "nearest"] = Field(
+        "middle",
+        description="the grasp lies between the boundary's middle and the skeleton point level "
+        "with it (middle), or between the skeleton's centre and the boundary point nearest it",
+    )
     grasp_offset: float = Field(0.0, description="along the grasping direction (-normal), m")
     liver_bed_ends: Literal["trim", "keep"] = Field(
         "trim",
@@ -477,9 +483,10 @@ def _extract(
             notes.append("surface points between skeleton and boundary are degenerate")
     if frame is not None:
         # 9. Grasp point, kept on the measured surface.
-        nearest = boundary_points[np.argmin(np.linalg.norm(boundary_points - skeleton_centre,
-                                                           axis=1))]
-        target = skeleton_centre + params.grasp_fraction * (nearest - skeleton_centre)
+        from_skeleton, to_boundary = _grasp_line(
+            boundary_points, boundary_pixels, skeleton_points, skeleton_centre,
+            params.grasp_toward)
+        target = from_skeleton + params.grasp_fraction * (to_boundary - from_skeleton)
         on_surface = region[np.argmin(np.linalg.norm(region - target, axis=1))]
         grasp = on_surface - params.grasp_offset * frame.normal
 
@@ -880,6 +887,39 @@ def _split_two_sided_runs(
         cuts = np.nonzero(right[1:] != right[:-1])[0] + 1
         out.extend(piece for piece in np.split(run, cuts) if piece.size)
     return out
+
+
+def _grasp_line(
+    boundary: FloatArray,
+    boundary_pixels: IntArray,
+    skeleton: FloatArray,
+    centre: FloatArray,
+    rule: Literal["middle", "nearest"],
+) -> tuple[FloatArray, FloatArray]:
+    """The skeleton point and the boundary point the grasp point lies between (paper: "between
+    the center of the skeleton and the boundary").
+
+    ``nearest``: the skeleton's centre and the boundary point nearest it. That centre is the
+    middle of the *visible* skeleton, and the forceps waiting at its home hides the fundus end
+    of it: in the twin (seeds 4, 10) the visible skeleton ran from grid column 4 to 7-9 of 0-10,
+    the grasp took a vertex two columns toward the neck, and the pull straightened the neck's
+    half of the boundary while the fundus half stayed bowed at 1 mm. ``middle``: the middle of
+    the *boundary* (the forceps does not cover the interface, which is the far side) and the
+    skeleton point level with it along the boundary's principal line, so the pull acts across
+    the middle of the bow.
+    """
+    if rule == "nearest":
+        toward = boundary[np.argmin(np.linalg.norm(boundary - centre, axis=1))]
+        return centre, np.asarray(toward, dtype=np.float64)
+    mean = boundary.mean(axis=0)
+    _, _, vt = np.linalg.svd(boundary - mean, full_matrices=False)
+    t = (boundary - mean) @ vt[0]
+    # Half-way along the principal line, not along the path: perspective stretches the near
+    # end of the path in the image, and depth noise lengthens a 3D path where it is worst.
+    t_mid = 0.5 * (float(t.min()) + float(t.max()))
+    middle = boundary[np.argmin(np.abs(t - t_mid))]
+    level = skeleton[np.argmin(np.abs((skeleton - mean) @ vt[0] - t_mid))]
+    return np.asarray(level, dtype=np.float64), np.asarray(middle, dtype=np.float64)
 
 
 def _trim_bed_ends(

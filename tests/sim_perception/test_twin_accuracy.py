@@ -33,6 +33,14 @@ class SeedFigures:
     sgbm_median: float  # default StereoParams, every valid pixel
     sgbm_gallbladder_median: float  # the twin's StereoParams (texture test off) on the organ
     working_distance: float
+    grasp_off_middle: float  # the grasp point's distance from the true boundary's middle, along it
+
+
+def _off_middle(point: np.ndarray, truth: np.ndarray) -> float:
+    arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))))
+    middle = truth[np.searchsorted(arc, 0.5 * arc[-1])]
+    _, _, vt = np.linalg.svd(truth - truth.mean(axis=0), full_matrices=False)
+    return float(abs((point - middle) @ vt[0]))
 
 
 @pytest.fixture(scope="module")
@@ -70,16 +78,31 @@ def figures() -> list[SeedFigures]:
                 sgbm_gallbladder_median=float(
                     np.median(np.abs(z2[..., 2][organ] - depth[organ]))),
                 working_distance=float(np.nanmedian(depth)),
+                grasp_off_middle=(np.inf if scene.grasp_point is None
+                                  else _off_middle(scene.grasp_point, truth)),
             ))
         finally:
             backend.close()
-    print("\nseed  boundary mean/median mm  coverage  points  SGBM median mm (all / organ)  z mm")
+    print("\nseed  boundary mean/median mm  coverage  points  SGBM median mm (all / organ)  z mm"
+          "  grasp off middle mm")
     for f in out:
         print(f"{f.seed:4d}  {f.boundary_mean * 1e3:6.2f} / {f.boundary_median * 1e3:4.2f}"
               f"          {f.boundary_coverage:5.3f}  {f.boundary_points:6d}  "
               f"{f.sgbm_median * 1e3:5.2f} / {f.sgbm_gallbladder_median * 1e3:4.2f}"
-              f"                  {f.working_distance * 1e3:5.1f}")
+              f"                  {f.working_distance * 1e3:5.1f}"
+              f"  {f.grasp_off_middle * 1e3:5.1f}")
     return out
+
+
+def test_the_grasp_point_lies_across_the_middle_of_the_boundary(
+    figures: list[SeedFigures],
+) -> None:
+    # The forceps waiting at its home hides the fundus end of the skeleton; a grasp from the
+    # visible skeleton's centre lay up to 14 mm toward the neck (seed 10), and the pull left the
+    # fundus half bowed. Measured 0.2-2.9 mm on seeds 0-9 (2026-12-17), under half the twin's
+    # 5-8 mm grid spacing: the forceps takes the vertex across from the middle.
+    for f in figures:
+        assert f.grasp_off_middle <= 0.003, f
 
 
 def test_boundary_covers_the_true_interface(figures: list[SeedFigures]) -> None:
