@@ -13,6 +13,8 @@ guards on every tick, returning the values it decided on so a trip in the audit 
 * ``hook_clear_of_forceps(min_distance)`` — DESIGN §8.7: the hook at least 5 mm from the
   forceps (energy through the hook into the forceps would burn what the forceps hold).
 * ``in_workspace(arm, margin)`` — DESIGN §8.4: the tool is inside the workspace envelope.
+* ``holding(arm)`` — the jaws hold tissue (not closed fully with no effort, the look of a
+  slipped or torn grasp, :func:`skills.jaw.grasp_lost`): a re-grasp decision.
 
 Positions of tools are *true* positions: the arm's kinematics plus the bias that vision
 estimated (``Runtime.visual``), or raw kinematics where the run has no correction.
@@ -30,9 +32,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from executive.conditions import Condition, ConditionResult
 from executive.runtime import Runtime
-from executive.tree.units import Duration, Length
+from executive.tree.units import Angle, Duration, Length
 from perception.scene import Scene, TrackState
 from skills.boundary_targets import distance_to_boundary
+from skills.jaw import grasp_lost, jaw_age_problem, read_driver_jaw
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, finite_points, scene_problem
 
 FloatArray = npt.NDArray[np.float64]
@@ -275,4 +278,41 @@ class InWorkspace(Condition[InWorkspaceParams]):
             return ConditionResult(
                 False, f"{self.params.arm} tip {values['tip_mm']} mm outside the workspace "
                 f"envelope (margin {self.params.margin * 1e3:.1f} mm)", values)
+        return ConditionResult(True, values=values)
+
+
+# ------------------------------------------------------------------------------------ holding
+
+
+class HoldingParams(_Params):
+    arm: str
+    closed_below: Angle = Field(default=math.radians(5.0),
+                                description="jaw at or below this with no effort: nothing held")
+    min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
+    max_age: Duration = Field(default=0.1, gt=0, description="jaw reading at most this old")
+
+
+class Holding(Condition[HoldingParams]):
+    """The arm's jaws hold tissue: the same rule ``grasp`` and ``pull_until_linear`` use.
+
+    A grasp that slipped or tore during the rounds leaves the forceps closed on nothing; the
+    dissection tree checks this before each round and grasps again rather than re-tensioning
+    with empty jaws (twin seed 12: every later round failed at once on "grasp lost").
+    """
+
+    Params = HoldingParams
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        driver = runtime.arms.get(self.params.arm)
+        if driver is None:
+            return ConditionResult(False, f"arm {self.params.arm!r} is not configured")
+        reading = read_driver_jaw(driver)
+        values = {"arm": self.params.arm, "jaw_deg": round(math.degrees(reading.angle), 2),
+                  "effort_nm": round(reading.effort, 4)}
+        stale = jaw_age_problem(reading, runtime.clock.now(), self.params.max_age)
+        if stale is not None:
+            return ConditionResult(False, f"cannot tell the grasp: {stale}", values)
+        if grasp_lost(reading, self.params.closed_below, self.params.min_effort):
+            return ConditionResult(False, f"{self.params.arm} holds nothing: "
+                                   f"{reading.describe()}", values)
         return ConditionResult(True, values=values)

@@ -29,7 +29,12 @@ class JawReading:
 
 def read_jaw(handle: Any) -> JawReading:
     """The jaw's measured angle and effort (read-only; nothing is commanded)."""
-    jaw = handle.driver.arm.jaw
+    return read_driver_jaw(handle.driver)
+
+
+def read_driver_jaw(driver: Any) -> JawReading:
+    """:func:`read_jaw` from an arm driver (conditions see drivers, not skill handles)."""
+    jaw = driver.arm.jaw
     angle = jaw.measured_jp()
     effort = jaw.measured_jf()
     return JawReading(float(angle.value), float(effort.value), float(angle.stamp))

@@ -82,6 +82,44 @@ root:
                           - condition: scene_fresh
                             name: boundary_visible
                             params: {max_age: 300 ms, min_boundary_points: 5}
+                          # A grasp that slipped or tore during a round leaves the forceps
+                          # closed on nothing, and every re-tension after it fails at once
+                          # (twin seed 12): clear the hook, open and lift the empty jaws, and
+                          # grasp and pull again from a fresh look.
+                          - selector:
+                              name: grasp_held
+                              memory: true
+                              children:
+                                - condition: holding
+                                  params: {arm: psm2}
+                                - sequence:
+                                    name: regrasp
+                                    children:
+                                      - timeout:
+                                          duration: 10 s
+                                          child:
+                                            skill: retract
+                                            name: clear_hook
+                                            params: {arm: psm1, distance: 5 mm, along: "-z", speed: 5 mm/s}
+                                      - timeout:
+                                          duration: 5 s
+                                          child:
+                                            skill: release
+                                            name: open_empty_jaws
+                                            params: {arm: psm2, open_angle: 60 deg}
+                                      - timeout:
+                                          duration: 10 s
+                                          child:
+                                            skill: retract
+                                            name: lift_empty_forceps
+                                            params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
+                                      - timeout:
+                                          duration: 3 s
+                                          child:
+                                            skill: wait_for_scene
+                                            name: view_for_regrasp
+                                            params: {max_age: 300 ms, min_points: 5, new: true}
+                                      - subtree: grasp_and_pull
                           - subtree: dissect_round
                     # The boundary vanished (the last attachments were cut, possibly in the
                     # middle of a round): look at the next Scene; if the boundary is still gone

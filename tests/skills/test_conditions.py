@@ -12,6 +12,8 @@ from perception.scene import Scene
 from skills.conditions import (
     BoundaryLinear,
     BoundaryLinearParams,
+    Holding,
+    HoldingParams,
     HookClearOfForceps,
     HookClearOfForcepsParams,
     InWorkspace,
@@ -149,3 +151,17 @@ def test_tip_near_boundary_counts_the_boundary_just_cut_under_the_hook() -> None
     result = recent.check(rig.runtime)
     assert not result.ok
     assert result.values["distance_mm"] > 4.0
+
+
+def test_holding_tells_a_hold_from_jaws_closed_on_nothing() -> None:
+    rig = rig_serving()
+    jaw = rig.arms["psm2"].jaw  # closed (0°) at the start
+    empty = Holding(HoldingParams(arm="psm2")).check(rig.runtime)
+    assert not empty.ok
+    assert "psm2 holds nothing" in empty.reason
+    assert empty.values["effort_nm"] == 0.0
+    jaw.holding_tissue = True  # closed on tissue: effort shows
+    held = Holding(HoldingParams(arm="psm2")).check(rig.runtime)
+    assert held.ok, held.reason
+    assert held.values["effort_nm"] > 0.1
+    assert "not configured" in Holding(HoldingParams(arm="psm9")).check(rig.runtime).reason

@@ -111,6 +111,30 @@ def test_cholecystectomy_dissection_runs_to_separation_and_retracts() -> None:
 
 
 
+def test_a_grasp_lost_before_a_round_is_grasped_again_first() -> None:
+    rig, _ = rig_for("cholecystectomy_dissection.yaml")
+    rig.start()
+    rig.tick_until(lambda r: any(e["node"].endswith("align_hook")
+                                 for e in r.named("node.start")), max_ticks=2000)
+    rig.arms["psm2"].jaw.holding_tissue = False  # the grasp slips: closed on nothing
+    rig.tick_until(lambda r: any(e["node"].endswith("open_empty_jaws")
+                                 for e in r.named("node.start")), max_ticks=2000)
+    rig.arms["psm2"].jaw.holding_tissue = True  # the new bite holds
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=3000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    ends = [e["node"].rsplit("/", 1)[-1] for e in rig.named("node.end")
+            if e["reason"] == "succeeded"]
+    regrasp = ["clear_hook", "open_empty_jaws", "lift_empty_forceps", "view_for_regrasp"]
+    assert [n for n in ends if n in regrasp] == regrasp  # once, in order
+    assert ends.count("grasp_gallbladder") == 2
+    assert ends.count("pull_straight") == 2
+    # no energy while the hook was cleared and the forceps grasped again
+    cleared = next(e["t"] for e in rig.named("node.start") if e["node"].endswith("clear_hook"))
+    regrasped = [e["t"] for e in rig.named("node.end") if e["node"].endswith("pull_straight")][-1]
+    assert not [s for s, e, _ in rig.energy_unit.on_intervals()
+                if s < regrasped and (e is None or e > cleared)]
+
+
 def rig_seeing(name: str, view: Callable[[Scene, float], Scene]) -> Rig:
     """``rig_for``, with every Scene of the tissue model passed through ``view(scene, t)``."""
     tissue = Tissue()
