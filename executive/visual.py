@@ -36,11 +36,13 @@ from perception.tracking import BiasEstimate, BiasParams, KinematicBiasEstimator
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Every keypoint that is rigid in the tool frame, per tool, as the twin builds them
-#: (``sim/instruments.py``; a test keeps the two equal). The FBF's tips ride on the jaws and are
-#: left out. When the anchor is hidden (the PCH's ``CentralScrew`` faces away from the camera
-#: once the hook stands orthogonal to the surface; the FBF's ``Center`` is not measured with
-#: the jaws open) the bias is still measured through whichever of these vision confirms.
+#: Every keypoint that is rigid in the tool frame *and measured where it is*, per tool, as the
+#: twin builds them (``sim/instruments.py``; a test keeps the two equal). The FBF's tips ride on
+#: the jaws and are left out. So is the PCH's ``StartHook``: its site (3.5 mm behind the bend)
+#: lies inside the clevis' rounded end, so the cloud under it is the clevis surface, 2.6-2.9 mm
+#: nearer the camera (twin seed 12: with the CentralScrew hidden it and CentralHook were the
+#: only samples, and their mean put the hook 1.7 mm deeper than believed, in the tissue). The
+#: bias is measured through whichever of these vision confirms (see ``consensus_residual``).
 DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
     "fbf": {
         "Head": (0.0, 0.0, -0.012),
@@ -51,7 +53,6 @@ DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
         "LeftScrewBottom": (-0.0016, -0.0026, -0.0085),
         "LeftScrewTop": (-0.0016, -0.0026, -0.0045),
         "CentralScrew": (0.0, -0.0026, -0.006),
-        "StartHook": (0.0, 0.0, -0.0035),
         "CentralHook": (0.0, 0.0, 0.0),
         "TipHook": (0.0, 0.002, 0.0008),
         "RightScrewTop": (0.0016, -0.0026, -0.0045),
@@ -65,6 +66,31 @@ DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
 DEFAULT_ANCHOR_OFFSETS: dict[str, tuple[float, float, float]] = {
     tool: DEFAULT_KEYPOINT_OFFSETS[tool][TIP_ANCHOR[Instrument(tool)]] for tool in ("fbf", "pch")
 }
+
+#: How far one keypoint's bias sample may lie from the samples' median (metres). A keypoint
+#: lifted onto another part of its own tool reads millimetres nearer the camera (twin: the PCH's
+#: bottom screws on the shaft's rim, 1.8-2.8 mm; StartHook on the clevis, 2.6-2.9 mm): one bad
+#: sample among agreeing ones. The kinematic orientation's ≈ 2° error moves these keypoints by
+#: ≈ 0.35 mm over their lever arms; 1 mm leaves room for that and for lifting noise.
+DEFAULT_MAX_SPREAD = 0.001
+
+
+def consensus_residual(samples: list[FloatArray], max_spread: float) -> FloatArray | None:
+    """The mean of the bias samples within ``max_spread`` of their (per-axis) median.
+
+    One sample is taken as it is; two that disagree by more than twice ``max_spread`` leave no
+    consensus, and the Scene gives no measurement (``None``) rather than a guess between them.
+    """
+    if not samples:
+        return None
+    stacked = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
+    median = np.median(stacked, axis=0)
+    keep = np.linalg.norm(stacked - median, axis=1) <= max_spread
+    if not keep.any():
+        return None
+    out: FloatArray = stacked[keep].mean(axis=0)
+    return out
+
 
 #: Best first: the state that describes an instrument seen through several keypoints.
 _STATE_RANK = {TrackState.CONFIRMED: 0, TrackState.COASTING: 1, TrackState.TENTATIVE: 2,
@@ -93,10 +119,12 @@ class VisualCorrection:
         driver: the arm.
         instrument: perception's name for the arm's instrument.
         anchor_offset: the tracked anchor keypoint in the tool frame.
-        keypoint_offsets: more keypoints rigid in the tool frame (name → offset). The anchor is
-            preferred whenever it is confirmed (its accuracy is the measured one); in a Scene
-            where it is not, every confirmed keypoint of this table gives a sample of the same
-            bias, ``tracked_k - measured_cp ∘ offset_k``, and their mean is folded in.
+        keypoint_offsets: more keypoints rigid in the tool frame (name → offset). Every
+            confirmed keypoint, the anchor and these, gives a sample of the same bias,
+            ``tracked_k - measured_cp ∘ offset_k``; samples further than ``max_spread`` from
+            their median are dropped and the mean of the rest is folded in (see
+            :func:`consensus_residual`).
+        max_spread: how far a keypoint's sample may lie from the samples' median, metres.
     """
 
     def __init__(
@@ -109,6 +137,7 @@ class VisualCorrection:
         enabled: bool = True,
         params: BiasParams | None = None,
         history: int = 64,
+        max_spread: float = DEFAULT_MAX_SPREAD,
     ) -> None:
         self.driver = driver
         self.instrument = instrument
@@ -120,6 +149,7 @@ class VisualCorrection:
             if name != self.anchor
         }
         self.enabled = enabled
+        self.max_spread = float(max_spread)
         self.estimator = KinematicBiasEstimator(params)
         self._stamps: deque[float] = deque(maxlen=history)
         self._poses: deque[Pose] = deque(maxlen=history)
@@ -153,17 +183,15 @@ class VisualCorrection:
         return self.estimator.update(residual, np.zeros(3), TrackState.CONFIRMED)
 
     def _residual(self, scene: Scene) -> FloatArray | None:
-        """``tracked - kinematic`` for this Scene: the anchor's, else the mean of the others'."""
+        """``tracked - kinematic`` for this Scene: the consensus of the confirmed keypoints."""
         estimate = scene.instruments.get(self.instrument)
         if estimate is None:
             return None
+        samples = []
         if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
             kinematic = self._point_at(scene.stamp, self.anchor_offset)
-            if kinematic is None or not np.all(np.isfinite(estimate.tip)):
-                return None
-            out: FloatArray = np.asarray(estimate.tip, dtype=np.float64) - kinematic
-            return out
-        samples = []
+            if kinematic is not None and np.all(np.isfinite(estimate.tip)):
+                samples.append(np.asarray(estimate.tip, dtype=np.float64) - kinematic)
         for name, offset in self.keypoint_offsets.items():
             track = estimate.tracks.get(name)
             if track is None or track.state is not TrackState.CONFIRMED:
@@ -171,10 +199,7 @@ class VisualCorrection:
             kinematic = self._point_at(scene.stamp, offset)
             if kinematic is not None and np.all(np.isfinite(track.position)):
                 samples.append(np.asarray(track.position, dtype=np.float64) - kinematic)
-        if not samples:
-            return None
-        mean: FloatArray = np.mean(samples, axis=0)
-        return mean
+        return consensus_residual(samples, self.max_spread)
 
     def _point_at(self, stamp: float, offset: FloatArray) -> FloatArray | None:
         """Where the kinematics put the tool-frame point ``offset`` at ``stamp`` (linearly

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from executive.devices.interfaces import Stamped
 from executive.geometry import Pose
-from executive.visual import DEFAULT_KEYPOINT_OFFSETS, VisualCorrection
+from executive.visual import DEFAULT_KEYPOINT_OFFSETS, VisualCorrection, consensus_residual
 from perception.scene import (
     TIP_ANCHOR,
     Instrument,
@@ -47,9 +47,13 @@ def track(name: str, position: np.ndarray, state: TrackState = TrackState.CONFIR
     return KeypointTrack(name, position, np.zeros(3), np.eye(3) * 1e-8, state)
 
 
-def scene(stamp: float, visible: dict[str, TrackState]) -> Scene:
-    """A Scene where the true tool is POSE shifted by BIAS; ``visible`` names the tracks."""
-    tracks = {name: track(name, POSE.apply(np.array(PCH[name])) + BIAS, state)
+def scene(stamp: float, visible: dict[str, TrackState],
+          misread: dict[str, np.ndarray] | None = None) -> Scene:
+    """A Scene where the true tool is POSE shifted by BIAS; ``visible`` names the tracks;
+    ``misread`` adds an error to some of them (lifted onto another part of the tool)."""
+    errors = misread or {}
+    tracks = {name: track(name, POSE.apply(np.array(PCH[name])) + BIAS
+                          + errors.get(name, np.zeros(3)), state)
               for name, state in visible.items()}
     anchor = tracks.get(TIP_ANCHOR[Instrument.PCH])
     tip = None if anchor is None or anchor.state is TrackState.LOST else anchor.position
@@ -96,7 +100,7 @@ def test_the_anchor_equivalent_tracked_position_is_where_the_anchor_truly_is() -
     ({"CentralScrew": TrackState.CONFIRMED}, TrackState.CONFIRMED),
     ({"CentralScrew": TrackState.LOST, "TipHook": TrackState.COASTING}, TrackState.COASTING),
     ({"CentralScrew": TrackState.LOST, "TipHook": TrackState.COASTING,
-      "StartHook": TrackState.CONFIRMED}, TrackState.CONFIRMED),
+      "CentralHook": TrackState.CONFIRMED}, TrackState.CONFIRMED),
     ({"CentralScrew": TrackState.LOST}, TrackState.LOST),
     ({}, TrackState.LOST),
 ])
@@ -124,8 +128,49 @@ def test_without_offsets_only_the_anchor_counts_as_before() -> None:
 def test_the_default_offsets_are_the_twins_instrument_geometry() -> None:
     from sim.instruments import FBF_KEYPOINTS, PCH_KEYPOINTS
 
-    for table, truth in ((DEFAULT_KEYPOINT_OFFSETS["pch"], PCH_KEYPOINTS),
+    # StartHook is left out: its site is inside the clevis, vision measures the clevis there.
+    for table, truth in ((DEFAULT_KEYPOINT_OFFSETS["pch"],
+                          {k: v for k, v in PCH_KEYPOINTS.items() if k != "StartHook"}),
                          (DEFAULT_KEYPOINT_OFFSETS["fbf"], FBF_KEYPOINTS)):
         assert set(table) == set(truth)
         for name, offset in table.items():
             assert np.allclose(offset, truth[name], atol=1e-12), name
+
+
+#: A keypoint lifted onto another part of its tool reads millimetres nearer the camera.
+ON_THE_SHAFT = np.array([0.0, 0.0, -0.0025])
+
+
+def test_a_keypoint_lifted_onto_another_part_of_the_tool_is_outvoted() -> None:
+    c, driver = correction()
+    seen = {"CentralScrew": TrackState.CONFIRMED, "LeftScrewTop": TrackState.CONFIRMED,
+            "RightScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+    for i in range(12):
+        driver.stamp = 0.1 * i
+        c.update(scene(0.1 * i, seen, misread={"TipHook": ON_THE_SHAFT}))
+    assert c.state.bias is not None
+    assert np.allclose(c.state.bias, BIAS, atol=1e-9)  # the other three agree
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS, atol=1e-9)  # what the §8.11 monitor reads
+
+
+def test_two_keypoints_that_disagree_measure_nothing() -> None:
+    c, _ = correction()
+    seen = {"CentralScrew": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+    feed_once = scene(0.0, seen, misread={"TipHook": ON_THE_SHAFT})
+    c.update(feed_once)
+    assert c.state.samples == 0
+    assert c.last_residual is None
+
+
+def test_consensus_keeps_samples_near_the_median() -> None:
+    good = [np.array([0.003, 0.0, 0.0]), np.array([0.0031, 0.0, 0.0001]),
+            np.array([0.0029, 0.0001, 0.0])]
+    bad = np.array([0.003, 0.0, -0.0025])
+    result = consensus_residual([*good, bad], max_spread=0.001)
+    assert result is not None
+    assert np.allclose(result, np.mean(good, axis=0), atol=1e-12)
+    single = consensus_residual([bad], max_spread=0.001)
+    assert single is not None
+    assert np.allclose(single, bad)
+    assert consensus_residual([], max_spread=0.001) is None
