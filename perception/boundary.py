@@ -37,7 +37,9 @@ Pipeline and the reasons behind each step:
    pixels on the boundary side, within the boundary's extent along the axis): normal = least
    variance axis, towards the camera; secondary = the in-plane axis closer to the
    skeleton→boundary direction, pointing that way (the paper's "realignment"); primary =
-   secondary × normal, so the frame is right-handed.
+   secondary × normal, so the frame is right-handed. By default (``frame_axes: boundary``) the
+   in-plane axes are turned to run along and square to the boundary's principal line, so that
+   the pull along -secondary is square to the boundary (see :func:`_surface_frame`).
 8. **Deviation** = mean distance of the boundary points from their principal line, weighted by
    the arc length each point stands for, so that 8-connected pixel steps (1 or √2 apart) do not
    bias it. ``deviation_max`` is the largest unweighted distance.
@@ -153,6 +155,11 @@ class BoundaryParams(BaseModel):
         "with it (middle), or between the skeleton's centre and the boundary point nearest it",
     )
     grasp_offset: float = Field(0.0, description="along the grasping direction (-normal), m")
+    frame_axes: Literal["boundary", "pca"] = Field(
+        "boundary",
+        description="in-plane axes of the surface frame: along/square to the boundary's line, "
+        "or the region's own PCA axes (the paper)",
+    )
     liver_bed_ends: Literal["trim", "keep"] = Field(
         "trim",
         description="trim: the boundary ends where the liver bed begins (the gallbladder's edge "
@@ -478,7 +485,7 @@ def _extract(
             f"({region.shape[0]} < {params.min_frame_points})"
         )
     else:
-        frame = _surface_frame(region, skeleton_centre, boundary_points)
+        frame = _surface_frame(region, skeleton_centre, boundary_points, params.frame_axes)
         if frame is None:
             notes.append("surface points between skeleton and boundary are degenerate")
     if frame is not None:
@@ -1106,8 +1113,21 @@ def _pca(points: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 
 def _surface_frame(
-    region: FloatArray, skeleton_centre: FloatArray, boundary_points: FloatArray
+    region: FloatArray,
+    skeleton_centre: FloatArray,
+    boundary_points: FloatArray,
+    axes: Literal["boundary", "pca"] = "boundary",
 ) -> SurfaceFrame | None:
+    """Normal from the PCA of ``region``; in-plane axes from the boundary's line or the PCA.
+
+    ``pca`` is the paper's rule: the region's in-plane principal axes, the secondary being the
+    one closer to skeleton → boundary. ``boundary`` turns them so that the primary runs along
+    the boundary's principal line (projected into the plane) and the secondary square to it:
+    the FBF pulls along -secondary, and only a pull square to the boundary straightens it. The
+    region between a pear-shaped sac's skeleton and its boundary is a wedge whose axis is 10°
+    off the boundary's (twin seed 10); at 10° a pull that reached 0.54 mm square to the line
+    bent it back to 0.93 mm after 20 mm (a shear along it).
+    """
     origin, eigval, eigvec = _pca(region)
     # One trimming pass: points far off the fitted plane (an instrument over the organ, a
     # stereo outlier) are dropped and the plane refitted.
@@ -1127,6 +1147,13 @@ def _surface_frame(
     secondary = max(in_plane, key=lambda axis: abs(float(axis @ towards_boundary)))
     if secondary @ towards_boundary < 0:
         secondary = -secondary
+    if axes == "boundary" and boundary_points.shape[0] >= 2:
+        _, _, line = _pca(boundary_points)
+        along = line[:, 2] - (line[:, 2] @ normal) * normal
+        if float(np.linalg.norm(along)) > 1e-9:
+            along /= np.linalg.norm(along)
+            square = np.cross(normal, along)
+            secondary = square if square @ towards_boundary >= 0 else -square
     secondary = secondary - (secondary @ normal) * normal
     secondary /= np.linalg.norm(secondary)
     primary = np.cross(secondary, normal)

@@ -34,6 +34,12 @@ class SeedFigures:
     sgbm_gallbladder_median: float  # the twin's StereoParams (texture test off) on the organ
     working_distance: float
     grasp_off_middle: float  # the grasp point's distance from the true boundary's middle, along it
+    frame_off_line_deg: float  # the surface frame's primary axis against the true boundary's line
+
+
+def _off_line_deg(primary: np.ndarray, truth: np.ndarray) -> float:
+    _, _, vt = np.linalg.svd(truth - truth.mean(axis=0), full_matrices=False)
+    return float(np.degrees(np.arccos(min(1.0, abs(float(primary @ vt[0]))))))
 
 
 def _off_middle(point: np.ndarray, truth: np.ndarray) -> float:
@@ -80,17 +86,19 @@ def figures() -> list[SeedFigures]:
                 working_distance=float(np.nanmedian(depth)),
                 grasp_off_middle=(np.inf if scene.grasp_point is None
                                   else _off_middle(scene.grasp_point, truth)),
+                frame_off_line_deg=(90.0 if scene.surface_frame is None
+                                    else _off_line_deg(scene.surface_frame.primary, truth)),
             ))
         finally:
             backend.close()
     print("\nseed  boundary mean/median mm  coverage  points  SGBM median mm (all / organ)  z mm"
-          "  grasp off middle mm")
+          "  grasp off middle mm  frame off line deg")
     for f in out:
         print(f"{f.seed:4d}  {f.boundary_mean * 1e3:6.2f} / {f.boundary_median * 1e3:4.2f}"
               f"          {f.boundary_coverage:5.3f}  {f.boundary_points:6d}  "
               f"{f.sgbm_median * 1e3:5.2f} / {f.sgbm_gallbladder_median * 1e3:4.2f}"
               f"                  {f.working_distance * 1e3:5.1f}"
-              f"  {f.grasp_off_middle * 1e3:5.1f}")
+              f"  {f.grasp_off_middle * 1e3:5.1f}  {f.frame_off_line_deg:5.1f}")
     return out
 
 
@@ -103,6 +111,14 @@ def test_the_grasp_point_lies_across_the_middle_of_the_boundary(
     # 5-8 mm grid spacing: the forceps takes the vertex across from the middle.
     for f in figures:
         assert f.grasp_off_middle <= 0.003, f
+
+
+def test_the_surface_frame_runs_along_the_boundary(figures: list[SeedFigures]) -> None:
+    # The FBF pulls along the frame's -secondary: square to the boundary it straightens it, 10°
+    # off it shears it (docs/skills.md). 0.1-2.3° on seeds 0-9; the region's own PCA axes (the
+    # paper's frame) were up to 9.5° off (seed 4).
+    for f in figures:
+        assert f.frame_off_line_deg <= 3.0, f
 
 
 def test_boundary_covers_the_true_interface(figures: list[SeedFigures]) -> None:
