@@ -35,7 +35,12 @@ from executive.runner import Monitor, Runner
 from executive.runtime import Runtime
 from executive.supervisor import Autonomy, RunState, Supervisor
 from executive.tree.loader import LoadedTree, load_tree
-from executive.visual import DEFAULT_ANCHOR_OFFSETS, DEFAULT_KEYPOINT_OFFSETS, VisualCorrection
+from executive.visual import (
+    DEFAULT_ANCHOR_OFFSETS,
+    DEFAULT_KEYPOINT_OFFSETS,
+    DEFAULT_TRACK_ONLY,
+    VisualCorrection,
+)
 
 #: Per-tick chatter that stays in events.jsonl but would drown the console.
 _CONSOLE_QUIET = frozenset(
@@ -157,6 +162,9 @@ class Session:
                 arm_config.anchor_offset or DEFAULT_ANCHOR_OFFSETS.get(arm_config.tool,
                                                                        (0.0, 0.0, 0.0)),
                 keypoint_offsets=_keypoint_offsets(arm_config),
+                # the defaults' track-only keypoints, unless the config gives its own table
+                track_only=(DEFAULT_TRACK_ONLY.get(arm_config.tool, frozenset())
+                            if arm_config.keypoint_offsets is None else ()),
                 enabled=config.visual_correction,
             )
             for name, arm_config in config.arms.items()

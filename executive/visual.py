@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import bisect
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,13 +36,12 @@ from perception.tracking import BiasEstimate, BiasParams, KinematicBiasEstimator
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Every keypoint that is rigid in the tool frame *and measured where it is*, per tool, as the
-#: twin builds them (``sim/instruments.py``; a test keeps the two equal). The FBF's tips ride on
-#: the jaws and are left out. So is the PCH's ``StartHook``: its site (3.5 mm behind the bend)
-#: lies inside the clevis' rounded end, so the cloud under it is the clevis surface, 2.6-2.9 mm
-#: nearer the camera (twin seed 12: with the CentralScrew hidden it and CentralHook were the
-#: only samples, and their mean put the hook 1.7 mm deeper than believed, in the tissue). The
-#: bias is measured through whichever of these vision confirms (see ``consensus_residual``).
+#: Every keypoint that is rigid in the tool frame, per tool, as the twin builds them
+#: (``sim/instruments.py``; a test keeps the two equal). The FBF's tips ride on the jaws and are
+#: left out. When the anchor is hidden (the PCH's ``CentralScrew`` faces away from the camera
+#: once the hook stands orthogonal to the surface) the tool counts as seen through whichever of
+#: these vision confirms, and the bias is measured through them (see ``consensus_residual``)
+#: except those of :data:`DEFAULT_TRACK_ONLY`.
 DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
     "fbf": {
         "Head": (0.0, 0.0, -0.012),
@@ -53,12 +52,21 @@ DEFAULT_KEYPOINT_OFFSETS: dict[str, dict[str, tuple[float, float, float]]] = {
         "LeftScrewBottom": (-0.0016, -0.0026, -0.0085),
         "LeftScrewTop": (-0.0016, -0.0026, -0.0045),
         "CentralScrew": (0.0, -0.0026, -0.006),
+        "StartHook": (0.0, 0.0, -0.0035),
         "CentralHook": (0.0, 0.0, 0.0),
         "TipHook": (0.0, 0.002, 0.0008),
         "RightScrewTop": (0.0016, -0.0026, -0.0045),
         "RightScrewBottom": (0.0016, -0.0026, -0.0085),
     },
 }
+
+#: Keypoints that show the tool is seen but do not measure its bias, because vision does not
+#: measure them where they are: the twin's ``StartHook`` (3.5 mm behind the bend) lies inside
+#: the clevis' rounded end, so the cloud under it is the clevis surface, 2.6-2.9 mm nearer the
+#: camera (seed 12: with the CentralScrew hidden it and CentralHook were the only samples, and
+#: their mean put the hook 1.7 mm deeper than believed, in the tissue). Left out of the table
+#: altogether, the hook counted as lost in every pose where only it was seen.
+DEFAULT_TRACK_ONLY: dict[str, frozenset[str]] = {"pch": frozenset({"StartHook"})}
 
 #: Offsets of each tool's tracked anchor keypoint from its control point, in the tool frame, as
 #: the twin's instruments are built (docs/sim.md); a real tool's come from its calibration.
@@ -125,6 +133,8 @@ class VisualCorrection:
             their median are dropped and the mean of the rest is folded in (see
             :func:`consensus_residual`).
         max_spread: how far a keypoint's sample may lie from the samples' median, metres.
+        track_only: keypoints of ``keypoint_offsets`` that count for :meth:`track_state` but
+            give no bias sample.
     """
 
     def __init__(
@@ -138,6 +148,7 @@ class VisualCorrection:
         params: BiasParams | None = None,
         history: int = 64,
         max_spread: float = DEFAULT_MAX_SPREAD,
+        track_only: Collection[str] = (),
     ) -> None:
         self.driver = driver
         self.instrument = instrument
@@ -150,6 +161,7 @@ class VisualCorrection:
         }
         self.enabled = enabled
         self.max_spread = float(max_spread)
+        self.track_only = frozenset(track_only)
         self.estimator = KinematicBiasEstimator(params)
         self._stamps: deque[float] = deque(maxlen=history)
         self._poses: deque[Pose] = deque(maxlen=history)
@@ -194,7 +206,7 @@ class VisualCorrection:
                 samples.append(np.asarray(estimate.tip, dtype=np.float64) - kinematic)
         for name, offset in self.keypoint_offsets.items():
             track = estimate.tracks.get(name)
-            if track is None or track.state is not TrackState.CONFIRMED:
+            if name in self.track_only or track is None or track.state is not TrackState.CONFIRMED:
                 continue
             kinematic = self._point_at(scene.stamp, offset)
             if kinematic is not None and np.all(np.isfinite(track.position)):

@@ -16,7 +16,12 @@ from scipy.spatial.transform import Rotation
 
 from executive.devices.interfaces import Stamped
 from executive.geometry import Pose
-from executive.visual import DEFAULT_KEYPOINT_OFFSETS, VisualCorrection, consensus_residual
+from executive.visual import (
+    DEFAULT_KEYPOINT_OFFSETS,
+    DEFAULT_TRACK_ONLY,
+    VisualCorrection,
+    consensus_residual,
+)
 from perception.scene import (
     TIP_ANCHOR,
     Instrument,
@@ -100,7 +105,7 @@ def test_the_anchor_equivalent_tracked_position_is_where_the_anchor_truly_is() -
     ({"CentralScrew": TrackState.CONFIRMED}, TrackState.CONFIRMED),
     ({"CentralScrew": TrackState.LOST, "TipHook": TrackState.COASTING}, TrackState.COASTING),
     ({"CentralScrew": TrackState.LOST, "TipHook": TrackState.COASTING,
-      "CentralHook": TrackState.CONFIRMED}, TrackState.CONFIRMED),
+      "StartHook": TrackState.CONFIRMED}, TrackState.CONFIRMED),
     ({"CentralScrew": TrackState.LOST}, TrackState.LOST),
     ({}, TrackState.LOST),
 ])
@@ -128,9 +133,7 @@ def test_without_offsets_only_the_anchor_counts_as_before() -> None:
 def test_the_default_offsets_are_the_twins_instrument_geometry() -> None:
     from sim.instruments import FBF_KEYPOINTS, PCH_KEYPOINTS
 
-    # StartHook is left out: its site is inside the clevis, vision measures the clevis there.
-    for table, truth in ((DEFAULT_KEYPOINT_OFFSETS["pch"],
-                          {k: v for k, v in PCH_KEYPOINTS.items() if k != "StartHook"}),
+    for table, truth in ((DEFAULT_KEYPOINT_OFFSETS["pch"], PCH_KEYPOINTS),
                          (DEFAULT_KEYPOINT_OFFSETS["fbf"], FBF_KEYPOINTS)):
         assert set(table) == set(truth)
         for name, offset in table.items():
@@ -174,3 +177,17 @@ def test_consensus_keeps_samples_near_the_median() -> None:
     assert single is not None
     assert np.allclose(single, bad)
     assert consensus_residual([], max_spread=0.001) is None
+
+
+def test_a_track_only_keypoint_shows_the_tool_but_measures_no_bias() -> None:
+    """The twin's StartHook is measured on the clevis, 2.6 mm in front of its site."""
+    driver = StubDriver()
+    c = VisualCorrection(driver, "pch", PCH["CentralScrew"],  # type: ignore[arg-type]
+                         keypoint_offsets=PCH, track_only=DEFAULT_TRACK_ONLY["pch"])
+    seen = {"CentralScrew": TrackState.LOST, "StartHook": TrackState.CONFIRMED}
+    for i in range(12):
+        driver.stamp = 0.1 * i
+        c.update(scene(0.1 * i, seen, misread={"StartHook": np.array([0.0, 0.0, -0.0026])}))
+    assert c.track_state(scene(1.2, seen)) is TrackState.CONFIRMED
+    assert c.state.samples == 0
+    assert c.last_residual is None
