@@ -16,7 +16,10 @@ motion ... The dissection round ends when no boundary point sufficiently distant
 * Safety (DESIGN §8.5), on every tick before the hook moves: the current target must be within
   ``max_target_distance`` (10 mm) of the tip and within ``max_direction_angle`` (±60°) of the
   boundary's local direction (oriented along the direction of travel); otherwise FAILURE with
-  the values. Targets within ``min_distance`` are being reached and skip the direction test.
+  the values. Targets within ``direction_check_from`` (2 mm) skip the direction test: a move
+  that short cannot leave the energy interlock's 2 mm band round the boundary, and at that
+  range the 3D angle is ill-conditioned (twin seed 12: a target 1.65 mm ahead, 0.9 mm of it in
+  depth lag, read 69° and failed the round at the same place round after round).
 * Speed ≤ 5 mm/s while cutting (§8.3): ``speed`` is validated against it and passed to the
   driver as the command's cap. Orientation: kept as aligned at the start.
 * Positions are true positions (``true_pose`` / ``servo_to``, visually corrected).
@@ -75,6 +78,10 @@ class FollowBoundaryParams(BaseModel):
     max_target_distance: Length = Field(default=0.01, gt=0, le=0.01)
     max_direction_angle: Angle = Field(default=math.radians(60.0), gt=0,
                                        le=math.radians(60.0))
+    direction_check_from: Length = Field(
+        default=0.002, gt=0, le=0.002,
+        description="targets nearer than this skip the direction test (≤ the 2 mm tip "
+                    "interlock, DESIGN §8.7)")
     require_track: bool = True
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
@@ -132,7 +139,8 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         along = boundary_direction(boundary, tip, radius=p.lookahead, reference=self._travel)
         unsafe = target_problem(tip, self._target, along, max_distance=p.max_target_distance,
                                 max_angle=p.max_direction_angle,
-                                min_check_distance=p.min_distance)
+                                min_check_distance=max(p.min_distance,
+                                                       p.direction_check_from))
         if unsafe is not None:
             return self.fail(f"unsafe target: {unsafe} (tip {_mm(tip)} mm, target "
                              f"{_mm(self._target)} mm)")

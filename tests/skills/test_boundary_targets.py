@@ -121,6 +121,12 @@ def test_target_check_refuses_far_and_sideways_targets_with_the_values() -> None
     assert "180°" in behind
     # being reached: no direction to judge
     assert target_problem(tip, tip + [0, 0.0005, 0], along, **kwargs) is None
+    # follow_boundary starts the direction test at 2 mm: a target 1.5 mm off at 70° (depth lag
+    # near the end of the boundary, twin seed 12) passes, the same at 3 mm does not
+    near = {**kwargs, "min_check_distance": 0.002}
+    sideways = np.array([np.cos(math.radians(70.0)), 0.0, np.sin(math.radians(70.0))])
+    assert target_problem(tip, tip + 0.0015 * sideways, along, **near) is None
+    assert target_problem(tip, tip + 0.003 * sideways, along, **near) is not None
 
 
 def test_distance_to_boundary_uses_segments_but_not_across_gaps() -> None:

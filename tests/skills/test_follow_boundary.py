@@ -115,6 +115,13 @@ def test_speed_above_the_cut_cap_is_a_load_error() -> None:
         rig_with(one_skill_tree("follow_boundary", {**FOLLOW, "speed": "6 mm/s"}))
 
 
+def test_the_direction_test_cannot_start_beyond_the_tip_interlock() -> None:
+    # Skipping it for targets up to 2 mm away is safe only because the energy interlock holds
+    # the tip within 2 mm of the boundary; beyond that a sideways target would go unchecked.
+    with pytest.raises(TreeLoadError, match="direction_check_from"):
+        rig_with(one_skill_tree("follow_boundary", {**FOLLOW, "direction_check_from": "3 mm"}))
+
+
 def test_times_out_safely() -> None:
     rig = run(rig_with(one_skill_tree("follow_boundary", FOLLOW, timeout="2 s"),
                        LiveScenes(boundary_here)))
