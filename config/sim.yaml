@@ -27,7 +27,7 @@ tissue:
 grasp:
   max_vertices: 4
   half_width: "2.5 mm"
-  half_gap: "3 mm"
+  half_gap: "4.5 mm"              # 9 mm jaws open at 60 deg span 9 mm at the tips
   half_length: "5 mm"
   hold_angle: "20 deg"
   release_margin: "5 deg"

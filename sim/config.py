@@ -93,7 +93,10 @@ class GraspConfig(_Model):
 
     max_vertices: int = Field(4, ge=1)
     half_width: Length = 0.0025  # jaw-volume half-extent across the jaws (tool x)
-    half_gap: Length = 0.003  # half-extent between the jaws (tool y)
+    # Half-extent between the jaws (tool y): 9 mm jaws open at 60° span 9 mm at the tips. At
+    # 3 mm the jaws could close between two rows of the flex's 5-8 mm grid and catch nothing
+    # (seed 10: vertices 3.4 and 4.1 mm either side), where a continuous sac would be caught.
+    half_gap: Length = 0.0045
     half_length: Length = 0.005  # half-extent along the jaws (tool z)
     hold_angle: Angle = 0.35  # jaw angle at which tissue stops the jaws (≈ 20°)
     release_margin: Angle = 0.09  # opening beyond the hold angle that lets go
