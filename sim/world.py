@@ -14,7 +14,8 @@ Tissue models (all driven by MuJoCo state, the physics itself is MuJoCo's):
   to 0 and shows no tissue effort.
 * tear: when the grasp equalities' constraint force exceeds ``tear_force`` for ``tear_time``
   the grasp slips (equalities off).
-* cut: an attachment within ``r_cut`` of the energised PCH electrode for ``t_dwell`` of
+* cut: an attachment (its strand, vertex to liver anchor: :meth:`World.attachment_nearest`)
+  within ``r_cut`` of the energised PCH electrode for ``t_dwell`` of
   continuous dwell is released (its link's limit or the pedicle's equality off) and its
   liver-bed patch is shown.
 * collateral: energy delivered with the electrode on the liver and farther than
@@ -314,6 +315,23 @@ class SimWorld:
         vertices = self.data.xpos[self.vertex_bodies[list(self.anatomy.boundary)]]
         return np.asarray(0.5 * (vertices + self.anchors), dtype=np.float64)
 
+    def attachment_nearest(self, point: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Distance from ``point`` to each attachment's strand, and the nearest point of each.
+
+        An attachment is the connective tissue from its vertex to its liver anchor, and a hook
+        cuts it anywhere along that strand, most often at the gallbladder's edge, where the
+        strand leaves the sac. Measured to the strand's midpoint, it lay 2 mm or more outside
+        the edge on the liver once the pull had taken up the slack, beyond the hook's 1.5 mm
+        reach from the edge that perception shows (seed 10: 3-4 mm in every round).
+        """
+        vertices = self.data.xpos[self.vertex_bodies[list(self.anatomy.boundary)]]
+        strand = self.anchors - vertices
+        lengths2 = np.einsum("ij,ij->i", strand, strand)
+        t = np.einsum("ij,ij->i", point - vertices, strand) / np.where(lengths2 > 0, lengths2, 1)
+        nearest = vertices + strand * np.clip(t, 0.0, 1.0)[:, None]
+        return (np.asarray(np.linalg.norm(nearest - point, axis=1), dtype=np.float64),
+                np.asarray(nearest, dtype=np.float64))
+
     def electrode_position(self) -> FloatArray:
         return self.pch.true_world_arrays()[0]
 
@@ -325,8 +343,7 @@ class SimWorld:
             return
         tip = self.electrode_position()
         power = c.power_cut if esu.mode is EnergyMode.CUT else c.power_coag
-        locations = self.attachment_locations()
-        distance = np.linalg.norm(locations - tip, axis=1)
+        distance, locations = self.attachment_nearest(tip)
         near = (distance <= c.r_cut) & self.attached
         self._dwell = np.where(near, self._dwell + dt, 0.0)
         for k in np.flatnonzero(self._dwell >= c.t_dwell - 1e-9):

@@ -114,6 +114,29 @@ def test_energised_dwell_cuts_and_exposes_liver_bed(fresh: SimBackend) -> None:
     assert int((labels == LABELS["liver_bed"]).sum()) > bed_before
 
 
+def test_the_hook_cuts_an_attachment_where_its_strand_leaves_the_gallbladder(
+        fresh: SimBackend) -> None:
+    # The strand runs from the vertex at the sac's edge to its anchor on the liver; the hook
+    # cuts it anywhere along it. At the edge (the vertex), 2+ mm from the strand's midpoint once
+    # the pull has taken up the slack, it cut nothing before (seed 10).
+    k = _middle_attachment(fresh)
+    w = fresh.world
+    vertex = w.data.xpos[w.vertex_bodies[w.anatomy.boundary[k]]].copy()
+    _hook_at(fresh, vertex)
+    energise(fresh, 0.3)
+    assert not fresh.ground_truth.attached[k]
+
+
+def test_the_hook_beside_a_strand_beyond_r_cut_cuts_nothing(fresh: SimBackend) -> None:
+    k = _middle_attachment(fresh)
+    w = fresh.world
+    distance, nearest = w.attachment_nearest(w.attachment_locations()[k])
+    assert distance[k] < 1e-9  # the midpoint lies on the strand
+    _hook_at(fresh, nearest[k] + np.array([0.0, 0.0, 1.2 * w.config.cut.r_cut]))  # above it
+    energise(fresh, 0.5)
+    assert fresh.ground_truth.attached[k]
+
+
 def test_unenergised_dwell_releases_nothing(fresh: SimBackend) -> None:
     k = _middle_attachment(fresh)
     attached = fresh.ground_truth.attached
