@@ -85,6 +85,7 @@ from executive.skill import Skill
 from executive.tree.units import Angle, Duration, Length, Speed
 from perception.scene import Scene, TrackState
 from skills.boundary_targets import first_target
+from skills.conditions import tool_points
 from skills.frames import ToolAxis, tool_axis
 from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
@@ -103,6 +104,11 @@ class ApproachParams(BaseModel):
 
     arm: str
     target: Literal["grasp_point", "boundary_start"]
+    clear_of: str | None = Field(
+        default=None,
+        description="boundary_start: the first boundary point at least `clearance` from this "
+                    "arm's tool (the forceps; DESIGN §8.7 keeps the hook 5 mm from it)")
+    clearance: Length = Field(default=0.008, gt=0, le=0.03)
     along: ToolAxis = Field(default="-x", description="approach direction, a tool axis")
     offset: Length = Field(default=0.0, ge=-0.02, le=0.01,
                            description="goal beyond (+) or short of (-) the target along 'along'")
@@ -153,14 +159,16 @@ class ApproachParams(BaseModel):
     )
 
 
-def scene_target(scene: Scene, target: str) -> FloatArray | None:
-    """The named target in ``scene`` (camera frame), or ``None`` when it has none."""
+def scene_target(scene: Scene, target: str, avoid: FloatArray | None = None,
+                 clearance: float = 0.0) -> FloatArray | None:
+    """The named target in ``scene`` (camera frame), or ``None`` when it has none; a
+    ``boundary_start`` at least ``clearance`` from the ``avoid`` points."""
     if target == "grasp_point":
         point = scene.grasp_point
         if point is None or not np.all(np.isfinite(point)):
             return None
         return np.asarray(point, dtype=np.float64)
-    return first_target(scene.boundary_points)
+    return first_target(scene.boundary_points, avoid=avoid, clearance=clearance)
 
 
 def _measured(scene: Scene, instrument: str, correction: Any = None) -> bool:
@@ -248,7 +256,12 @@ class Approach(Skill[ApproachParams]):
             return Status.RUNNING
         target: FloatArray | None = self._latched
         if target is None:
-            seen = scene_target(scene, self.params.target)
+            avoid = None
+            if self.params.clear_of is not None:
+                other = self.arm(self.params.clear_of)
+                avoid = tool_points(self.runtime, self.params.clear_of, instrument_of(other),
+                                    self.params.max_scene_age)
+            seen = scene_target(scene, self.params.target, avoid, self.params.clearance)
             if seen is None:
                 why = "; ".join(scene.errors) or "not in the Scene"
                 return self.fail(f"no target: {self.params.target} ({why})")

@@ -74,11 +74,23 @@ FRAGMENT_GAP = 0.003
 
 
 def first_target(boundary: npt.ArrayLike, *, min_run: float = MIN_START_RUN,
-                 gap: float = FRAGMENT_GAP) -> FloatArray | None:
+                 gap: float = FRAGMENT_GAP, avoid: npt.ArrayLike | None = None,
+                 clearance: float = 0.0) -> FloatArray | None:
     """The first boundary point (perception orders them clockwise from the centre), skipping
     leading fragments shorter than ``min_run`` that a gap over ``gap`` separates from the rest;
-    a boundary made only of such fragments starts at its first point."""
+    a boundary made only of such fragments starts at its first point.
+
+    With ``avoid`` (points of another tool) and ``clearance``, boundary points within
+    ``clearance`` of any of them are left out first: a round started there trips the energy
+    interlock's 5 mm forceps clearance (DESIGN §8.7) at once, and the next round starts there
+    again (twin seed 12: every round after the ninth). ``None`` when nothing is left.
+    """
     points = _points(boundary)
+    if avoid is not None and clearance > 0 and points.shape[0]:
+        others = np.asarray(avoid, dtype=np.float64).reshape(-1, 3)
+        if others.shape[0]:
+            near = np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2).min(axis=1)
+            points = points[near >= clearance]
     if points.shape[0] == 0:
         return None
     steps = np.linalg.norm(np.diff(points, axis=0), axis=1)

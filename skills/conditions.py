@@ -213,6 +213,19 @@ def _tracked_points(scene: Scene, instrument: str) -> list[FloatArray]:
     ]
 
 
+def tool_points(runtime: Runtime, arm: str, instrument: str, max_age: float) -> FloatArray:
+    """(K, 3) points of ``arm``'s tool: its true control point and, from a fresh Scene, every
+    tracked keypoint of ``instrument`` -- what :class:`HookClearOfForceps` measures between."""
+    points = []
+    tip = true_tip(runtime, arm)
+    if tip is not None:
+        points.append(tip)
+    scene, problem = _fresh(runtime, max_age)
+    if problem is None and scene is not None:
+        points += _tracked_points(scene, instrument)
+    return np.asarray(points, dtype=np.float64).reshape(-1, 3)
+
+
 class HookClearOfForceps(Condition[HookClearOfForcepsParams]):
     """The hook is at least ``min_distance`` from the forceps.
 

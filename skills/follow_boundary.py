@@ -9,6 +9,13 @@ motion ... The dissection round ends when no boundary point sufficiently distant
 
 * The first target is the boundary's first point; the tree brings the hook there first
   (``approach(target: boundary_start)``), so the safety check below holds from the first tick.
+* With ``clear_of`` (the forceps' arm), the first target is the first boundary point at least
+  ``clearance`` from that tool, as ``approach(boundary_start)`` with the same parameters picks
+  it: a round started nearer trips the energy interlock's 5 mm clearance at once.
+* With ``end_dwell``, the hook stays at the last target that long, energy still on beside it,
+  before the round ends: arriving at the end the hook is within the cut radius of the last
+  attachment for less than the 0.2 s dwell a cut takes (twin: the firm neck attachment was
+  never cut).
 * On reaching a target (true tip within ``reach_tolerance``), the next one is chosen from the
   newest Scene's boundary: the furthest point within ``lookahead`` and within ``cone`` of the
   direction of motion (from the previous target to the reached one; for the first target, the
@@ -49,6 +56,7 @@ from skills.boundary_targets import (
     select_next_target,
     target_problem,
 )
+from skills.conditions import tool_points
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     finite_points,
@@ -84,6 +92,14 @@ class FollowBoundaryParams(BaseModel):
                     "interlock, DESIGN §8.7)")
     require_track: bool = True
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+    clear_of: str | None = Field(
+        default=None,
+        description="the first target at least `clearance` from this arm's tool, as approach's "
+                    "boundary_start with the same parameters")
+    clearance: Length = Field(default=0.008, gt=0, le=0.03)
+    end_dwell: Duration = Field(
+        default=0.0, ge=0, le=2.0,
+        description="stay at the last target this long before the round ends")
 
 
 class FollowBoundary(Skill[FollowBoundaryParams]):
@@ -101,6 +117,7 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         self._previous: FloatArray | None = None
         self._travel: FloatArray | None = None
         self.targets_reached = 0
+        self._ended_at: float | None = None
 
     def on_tick(self) -> Status:
         p = self.params
@@ -119,21 +136,35 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         arm = self.arm(self.params.arm)
         tip = arm.true_pose().position
         if self._target is None:
-            self._target = first_target(boundary)
-        assert self._target is not None
+            avoid = None
+            if p.clear_of is not None:
+                avoid = tool_points(self.runtime, p.clear_of, instrument_of(self.arm(p.clear_of)),
+                                    p.max_scene_age)
+            self._target = first_target(boundary, avoid=avoid, clearance=p.clearance)
+            if self._target is None:
+                return self.fail(f"no boundary point {p.clearance * 1e3:.1f} mm clear of "
+                                 f"{p.clear_of} to start from")
         if float(np.linalg.norm(self._target - tip)) <= p.reach_tolerance:
-            self.targets_reached += 1
+            if self._ended_at is None:  # counted once, not on every tick of the end dwell
+                self.targets_reached += 1
             motion = self._motion_direction(boundary, tip)
             choice = None if motion is None else select_next_target(
                 boundary, tip, motion, lookahead=p.lookahead, min_distance=p.min_distance,
                 cone=p.cone,
             )
+            if choice is None and p.end_dwell > 0:
+                if self._ended_at is None:
+                    self._ended_at = self.now()
+                if self.now() - self._ended_at < p.end_dwell - 1e-9:
+                    arm.servo_to(Pose(self._target, self._rotation), max_speed=p.speed)
+                    return Status.RUNNING
             if choice is None:
                 return self.succeed(
                     f"round complete after {self.targets_reached} targets: no boundary point "
                     f"more than {p.min_distance * 1e3:.1f} mm away within "
                     f"{p.lookahead * 1e3:.1f} mm and ±{math.degrees(p.cone):.0f}° ahead"
                 )
+            self._ended_at = None  # the boundary goes on after all (re-read every Scene)
             self._previous, self._target = self._target, choice.point
             self._travel = choice.point - tip
         along = boundary_direction(boundary, tip, radius=p.lookahead, reference=self._travel)

@@ -24,7 +24,9 @@ deviation of the boundary is below 0.5 mm". Here:
   ``overshoot`` above the lowest deviation seen (further pulling bends the boundary again), or
   when the next step would exceed ``max_total``, the forceps returns to the pull distance of that
   lowest reading and the skill succeeds if the median of ``settle_frames`` new Scenes there is
-  below ``accept_deviation`` (and fails, saying so, if not). Tissue does not always straighten
+  below ``accept_deviation`` (and fails, saying so, if not; at the cap it goes back even when
+  the lowest reading was above ``accept_deviation``, so a failed pull does not leave the
+  forceps its whole ``max_total`` further on). Tissue does not always straighten
   to the paper's 0.5 mm: in the twin the deviation bottoms out at 0.4-1 mm on many seeds and
   rises past the bottom as the tension bows the boundary the other way; a pull that goes on to
   its cap leaves it worse than at its best. ``None`` (the default) keeps the paper's rule;
@@ -177,9 +179,13 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         else:
             self._past_best = 0
         at_cap = self._pulled + self.params.step > self.params.max_total + 1e-9
-        if self.params.accept_deviation is not None and self._best[0] < (
-            self.params.accept_deviation
-        ) and (at_cap or self._past_best >= self.params.overshoot_steps):
+        # At the cap it goes back to its best whatever that was, and fails there if it is not
+        # good enough: a failed re-tension left the forceps its whole max_total further on, round
+        # after round (twin seed 12: nine re-tensions, 45 mm). Past its best only when that best
+        # would be accepted; otherwise the pull goes on and may still improve.
+        past = (self._past_best >= self.params.overshoot_steps
+                and self._best[0] < (self.params.accept_deviation or 0.0))
+        if self.params.accept_deviation is not None and (at_cap or past):
             return self._return_to_best(arm, "cap reached" if at_cap else "past its best")
         if at_cap:
             return self.fail(

@@ -37,30 +37,35 @@ root:
       sequence:
         name: round
         children:
-          - selector:
-              name: tension
-              memory: true            # once re-tensioning starts it pulls to 0.5 mm
-              children:
-                - condition: boundary_linear
-                  name: still_linear
-                  params: {max_deviation: 1 mm}
-                - timeout:
-                    duration: 60 s
-                    child:
-                      skill: pull_until_linear
-                      name: retension
-                      # Past its best it goes back there and accepts 1 mm, as the first pull
-                      # does (grasp_and_pull.yaml): pulling on to the cap every round added
-                      # tension round after round until the grasp tore (twin seed 12).
-                      params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm,
-                               outlier: 6 mm, outlier_jump: 1.5 mm, accept_deviation: 1 mm,
-                               overshoot: 0.3 mm, overshoot_steps: 2}
-                # The extra pull could not bring it under 0.5 mm (what remains of the boundary
-                # after a round is shorter and held at its cut end): still straight enough to
-                # cut along, the same 1 mm that decides whether to re-tension at all.
-                - condition: boundary_linear
-                  name: linear_enough
-                  params: {max_deviation: 1 mm}
+          # Re-tension is tried, not required: once part of the boundary is cut, what is left
+          # may not straighten under 5 mm more pull (twin seed 10: 1.5-3 mm round after round,
+          # and every round failed there), and the rounds follow the boundary online.
+          - force_success:
+              child:
+                selector:
+                  name: tension
+                  memory: true            # once re-tensioning starts it pulls to 0.5 mm
+                  children:
+                    - condition: boundary_linear
+                      name: still_linear
+                      params: {max_deviation: 1 mm}
+                    - timeout:
+                        duration: 60 s
+                        child:
+                          skill: pull_until_linear
+                          name: retension
+                          # Past its best it goes back there and accepts 1 mm, as the first pull
+                          # does (grasp_and_pull.yaml): pulling on to the cap every round added
+                          # tension round after round until the grasp tore (twin seed 12).
+                          params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm,
+                                   outlier: 6 mm, outlier_jump: 1.5 mm, accept_deviation: 1 mm,
+                                   overshoot: 0.3 mm, overshoot_steps: 2}
+                    # The extra pull could not bring it under 0.5 mm (what remains of the boundary
+                    # after a round is shorter and held at its cut end): still straight enough to
+                    # cut along, the same 1 mm that decides whether to re-tension at all.
+                    - condition: boundary_linear
+                      name: linear_enough
+                      params: {max_deviation: 1 mm}
 
           - timeout:
               duration: 20 s
@@ -74,6 +79,10 @@ root:
                   offset: 0 mm
                   speed: $reposition_speed
                   tolerance: 0.5 mm
+                  # where the interlock's 5 mm forceps clearance holds (the same clearance as
+                  # follow_boundary's first target below)
+                  clear_of: psm2
+                  clearance: 8 mm
 
           - guard:
               name: energy_interlocks
@@ -102,5 +111,9 @@ root:
                             min_distance: 1 mm
                             cone: 60 deg
                             speed: $cut_speed
+                            clear_of: psm2
+                            clearance: 8 mm
+                            # the last attachment needs the cut's 0.2 s dwell
+                            end_dwell: 0.4 s
                     - skill: energize
                       params: {mode: cut, max_on: 1 s}

@@ -49,6 +49,35 @@ def test_follows_the_boundary_to_its_end() -> None:
     assert rig.arms["psm1"].commands[-1].kind == "hold"
 
 
+def test_with_end_dwell_the_hook_stays_at_the_end_before_the_round_ends() -> None:
+    def finish(params: dict[str, object]) -> tuple[float, str]:
+        rig = run(rig_with(one_skill_tree("follow_boundary", params, timeout="30 s"),
+                           LiveScenes(boundary_here)))
+        assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+        end = end_of(rig)
+        return float(end["t"]), str(end["detail"])
+
+    plain_t, plain = finish(FOLLOW)
+    dwell_t, dwelt = finish({**FOLLOW, "end_dwell": "0.5 s"})
+    assert 0.5 - 1e-6 <= dwell_t - plain_t <= 0.6 + 1e-6  # one tick of slack
+    # the same targets: the end is counted once, not on every tick of the dwell
+    assert dwelt.split(":")[0] == plain.split(":")[0]
+
+
+def test_with_clear_of_the_round_starts_clear_of_the_forceps() -> None:
+    """Twin seed 12: the boundary's first point lay 3.5 mm from the forceps, the interlock
+    tripped at every start, and no round got going."""
+    from skills.boundary_targets import first_target
+
+    points = make_scene(0.0, shape="curved", centre=CENTRE, n_points=31).boundary_points
+    forceps = points[:3].mean(axis=0)[None, :]
+    start = first_target(points, avoid=forceps, clearance=0.008)
+    assert start is not None
+    assert float(np.linalg.norm(start - forceps[0])) >= 0.008
+    assert np.linalg.norm(points - forceps[0], axis=1)[0] < 0.008  # the plain start is not
+    assert first_target(points, avoid=points, clearance=0.008) is None
+
+
 def test_rereads_the_boundary_from_every_new_scene() -> None:
     def drifting(t: float, rig: Rig | None) -> Scene:
         shift = 0.0015 if t > 3.0 else 0.0  # the tissue moves 1.5 mm toward +y mid-round

@@ -201,11 +201,15 @@ def test_at_the_cap_the_pull_returns_to_its_best_too() -> None:
     assert end_of(rig)["detail"].startswith("boundary accepted: cap reached, back at the best pull")
 
 
-def test_a_best_above_accept_deviation_still_fails_at_the_cap() -> None:
+def test_a_best_above_accept_deviation_fails_back_at_that_best() -> None:
     rig = run(holding(one_skill_tree("pull_until_linear", {**ACCEPT, "max_total": "5 mm"}),
                       LiveScenes(tissue(v_shaped(0.0012, 0.003)))))
     assert rig.state is RunState.FAILED
-    assert end_of(rig)["detail"].startswith("max_total 5.0 mm reached")
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("cap reached, back at the best pull 3.0 mm (lowest 1.20 mm")
+    assert "≥ 1.00 mm" in detail
+    # not left 5 mm on: back where it was best
+    assert abs(START_Z - camera_tip(rig, "psm2")[2] - 0.003) < 1e-4
 
 
 def test_a_return_that_no_longer_reads_below_accept_deviation_fails() -> None:
