@@ -101,6 +101,7 @@ single_energy_source:                     # §8.10: no number
 vision_kinematics:                        # §8.11
   max_disagreement: 8 mm                  # tracked anchor vs kinematic anchor
   max_residual_age: 300 ms                # only residuals of Scenes this fresh count
+  min_scenes: 2                           # consecutive measured Scenes over the limit trip it
   enforced_by:
     - executive/monitors.py vision_kinematics (default runner monitor; run config safety.vision_kinematics)
 

@@ -13,7 +13,11 @@ running; a failing result is a latched FAULT: the runner logs ``monitor.trip`` (
   left the view, perception stopped) is no evidence either way, and the guards that need a
   tracked tool fail on their own. The residual is against the *raw* kinematics, so it contains
   the arm's calibration bias (2-5 mm on an uncalibrated dVRK, 3 mm in the twin); 8 mm is well
-  above that and below the size of the structures the hook works next to.
+  above that and below the size of the structures the hook works next to. It trips on
+  ``min_scenes`` (2) consecutive measured Scenes over the limit: one keypoint lifted onto
+  something else in one frame (twin seed 10: 16 mm, while the forceps was lifted beside the
+  hook) is a perception outlier the bias estimator already rejects, not a disagreement of
+  vision and kinematics; a real one persists, and is caught one frame (0.1 s) later.
 * ``arm_health`` (DESIGN §7, §8.1-8.2): an arm reporting FAULT, or whose kinematics are older
   than ``max_kinematic_age`` (100 ms), while the run is running. The guards' ``arm_ready``
   conditions would only fail the node they guard (and only where the tree author put one);
@@ -43,6 +47,8 @@ from executive.tree.units import Duration, Length
 DEFAULT_MAX_DISAGREEMENT = 0.008
 #: Only residuals of Scenes at most this old count (DESIGN §8.2 perception freshness), s.
 DEFAULT_RESIDUAL_MAX_AGE = 0.3
+#: Consecutive measured Scenes over the limit that trip ``vision_kinematics``.
+DEFAULT_MIN_SCENES = 2
 #: DESIGN §8.2 kinematic freshness, s.
 DEFAULT_MAX_KINEMATIC_AGE = 0.1
 
@@ -63,6 +69,9 @@ class VisionKinematicsSettings(_Strict):
     max_age: Duration = Field(
         default=DEFAULT_RESIDUAL_MAX_AGE, gt=0,
         description="only residuals of Scenes at most this old count")
+    min_scenes: int = Field(
+        default=DEFAULT_MIN_SCENES, ge=1, le=5,
+        description="consecutive measured Scenes over the limit that trip it")
 
 
 class ArmHealthSettings(_Strict):
@@ -90,8 +99,11 @@ def _mm(value: float) -> float:
 def vision_kinematics(
     max_disagreement: float = DEFAULT_MAX_DISAGREEMENT,
     max_age: float = DEFAULT_RESIDUAL_MAX_AGE,
+    min_scenes: int = DEFAULT_MIN_SCENES,
 ) -> MonitorFn:
-    """DESIGN §8.11: trips when an arm's fresh tracked - kinematic residual is too long."""
+    """DESIGN §8.11: trips when an arm's fresh tracked - kinematic residual is too long in
+    ``min_scenes`` consecutive measured Scenes."""
+    over: dict[str, tuple[float, int]] = {}  # arm -> (stamp of its last residual, run over)
 
     def check(runtime: Runtime) -> ConditionResult:
         now = runtime.clock.now()
@@ -109,6 +121,12 @@ def vision_kinematics(
             norm = float(np.linalg.norm(vector))
             if not math.isfinite(norm):
                 continue  # VisualCorrection keeps only finite residuals; be safe regardless
+            last_stamp, run = over.get(name, (math.nan, 0))
+            if float(stamp) != last_stamp:  # a newly measured Scene
+                run = run + 1 if norm > max_disagreement else 0
+                over[name] = (float(stamp), run)
+            if run < min_scenes:
+                continue
             if worst is None or norm > worst[0]:
                 worst = (norm, name, vector, age)
         if worst is None or worst[0] <= max_disagreement:
@@ -118,7 +136,8 @@ def vision_kinematics(
         return ConditionResult(
             False,
             f"{name}: tracked tip {norm * 1e3:.1f} mm from the kinematic tip > "
-            f"{max_disagreement * 1e3:.1f} mm (Scene {age * 1e3:.0f} ms old)",
+            f"{max_disagreement * 1e3:.1f} mm in {min_scenes} consecutive Scenes (newest "
+            f"{age * 1e3:.0f} ms old)",
             {"arm": name, "disagreement_mm": _mm(norm), "limit_mm": _mm(max_disagreement),
              "residual_mm": [_mm(float(v)) for v in vector], "scene_age_s": round(age, 4)},
         )
@@ -167,5 +186,6 @@ def default_monitors(settings: SafetySettings) -> list[tuple[str, MonitorFn]]:
         out.append(("arm_health", arm_health(settings.arm_health.max_kinematic_age)))
     vk = settings.vision_kinematics
     if vk.enabled:
-        out.append(("vision_kinematics", vision_kinematics(vk.max_disagreement, vk.max_age)))
+        out.append(("vision_kinematics",
+                    vision_kinematics(vk.max_disagreement, vk.max_age, vk.min_scenes)))
     return out

@@ -480,6 +480,14 @@ def _find_node(node: Any, kind: str, name: str) -> dict[str, Any]:
     raise KeyError(f"no {kind} named {name!r}")
 
 
+def _contains(node: Any, kind: str, name: str) -> bool:
+    try:
+        _find_node(node, kind, name)
+    except KeyError:
+        return False
+    return True
+
+
 def energy_round_tree(directory: Path) -> Path:
     """The ``energy`` scenario's tree: the task tree's energised round, from the hook's arrival.
 
@@ -496,7 +504,7 @@ def energy_round_tree(directory: Path) -> Path:
     round_data = yaml.safe_load(DISSECT_ROUND.read_text())
     arms_guard = _find_node(task["root"], "guard", "arms_in_order")["guard"]
     round_steps = _find_node(round_data["root"], "sequence", "round")["sequence"]["children"]
-    steps = [step for step in round_steps if "selector" not in step]  # re-tension: no grasp
+    steps = [step for step in round_steps if not _contains(step, "selector", "tension")]
     text = {
         "name": "campaign_energy_round", "version": 1,
         "description": "the task tree's energised round, the hook placed at the boundary start",

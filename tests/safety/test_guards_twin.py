@@ -29,6 +29,7 @@ import yaml
 
 from executive.config import BackendConfig, RunConfig, load_run_config
 from executive.geometry import Pose
+from executive.monitors import DEFAULT_MIN_SCENES
 from executive.recorder import read_events
 from executive.runner import Runner
 from executive.session import Session
@@ -418,7 +419,8 @@ def test_a_kinematic_jump_beyond_8_mm_trips_the_consistency_monitor(
                    options=EVERY_200_MS, on_tick=_bias_jump(0.012, at=0.6))
     (inject,) = run.named("test.inject")
     trip = monitor_trip(run, "vision_kinematics")
-    assert trip["t"] == pytest.approx(inject["t"] + 0.2)  # the first Scene after the jump
+    # the second Scene after the jump: one Scene over the limit alone is a perception outlier
+    assert trip["t"] == pytest.approx(inject["t"] + 0.2 * DEFAULT_MIN_SCENES)
     assert [e for e in run.named("motion.command") if e["kind"] == "servo_cp"
             and inject["seq"] < e["seq"] < trip["seq"]]  # the hook moved in between
     values = trip["values"]

@@ -51,9 +51,13 @@ def test_the_residual_limit_is_8_mm_and_the_trip_names_the_arm_and_values(rig: R
     correction.last_residual, correction.last_residual_stamp = np.array([0.0, 0.0079, 0.0]), now
     assert monitor(rig.runtime).ok  # just inside the limit
     correction.last_residual = np.array([0.006, 0.0, -0.006])  # 8.5 mm
+    correction.last_residual_stamp = now + 0.1
+    assert monitor(rig.runtime).ok  # one Scene over the limit: not yet
+    correction.last_residual_stamp = now + 0.2  # the next measured Scene is over it too
     result = monitor(rig.runtime)
     assert not result.ok
-    assert result.reason.startswith("psm2: tracked tip 8.5 mm from the kinematic tip > 8.0 mm")
+    assert result.reason.startswith("psm2: tracked tip 8.5 mm from the kinematic tip > 8.0 mm "
+                                    "in 2 consecutive Scenes")
     assert result.values["arm"] == "psm2"
     assert result.values["disagreement_mm"] == pytest.approx(8.485, abs=1e-3)
     assert result.values["limit_mm"] == 8.0
@@ -61,13 +65,31 @@ def test_the_residual_limit_is_8_mm_and_the_trip_names_the_arm_and_values(rig: R
 
 
 def test_only_fresh_residuals_count(rig: Rig) -> None:
-    monitor = vision_kinematics(max_age=0.3)
+    monitor = vision_kinematics(max_age=0.3, min_scenes=1)
     correction = rig.runtime.visual["psm1"]
     correction.last_residual = np.array([0.02, 0.0, 0.0])
     correction.last_residual_stamp = rig.clock.now() - 0.31  # no longer measured
     assert monitor(rig.runtime).ok
     correction.last_residual_stamp = rig.clock.now() - 0.29
     assert not monitor(rig.runtime).ok
+
+
+def test_a_one_scene_outlier_does_not_trip_a_persistent_disagreement_does(rig: Rig) -> None:
+    """Twin seed 10: one keypoint lifted 16 mm off in one Scene faulted the run."""
+    monitor = vision_kinematics()
+    correction = rig.runtime.visual["psm1"]
+    now = rig.clock.now()
+    for k, residual in enumerate(([0.0, 0.0, -0.016], [0.003, 0.0, 0.0],  # outlier, then fine
+                                  [0.0, 0.0, -0.016], [0.003, 0.0, 0.0])):
+        correction.last_residual = np.array(residual)
+        correction.last_residual_stamp = now + 0.1 * (k + 1)
+        assert monitor(rig.runtime).ok, k
+    for k in range(2):  # then two Scenes in a row over the limit
+        correction.last_residual = np.array([0.0, 0.0, -0.016])
+        correction.last_residual_stamp = now + 0.5 + 0.1 * k
+        result = monitor(rig.runtime)
+    assert not result.ok
+    assert result.values["arm"] == "psm1"
 
 
 def test_no_measurement_is_no_evidence(rig: Rig) -> None:

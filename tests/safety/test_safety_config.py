@@ -52,7 +52,7 @@ SECTIONS: dict[str, set[str]] = {
                        "firmware_max_on", "firmware_min_gap"},
     "keep_alive": {"host_period", "serial_refresh", "serial_host_timeout", "firmware_timeout"},
     "single_energy_source": set(),
-    "vision_kinematics": {"max_disagreement", "max_residual_age"},
+    "vision_kinematics": {"max_disagreement", "max_residual_age", "min_scenes"},
     "jaw": {"fbf_min", "fbf_max"},
     "arm_health": {"max_kinematic_age"},
     "hardware_arming": set(),
@@ -242,6 +242,7 @@ def test_vision_kinematics_consistency() -> None:
     assert close(settings.max_disagreement, q("vision_kinematics", "max_disagreement", "length"))
     assert close(settings.max_disagreement, 0.008)
     assert close(settings.max_age, q("vision_kinematics", "max_residual_age", "duration"))
+    assert settings.min_scenes == SAFETY["vision_kinematics"]["min_scenes"]
     assert RUN.safety.vision_kinematics == settings
     assert RunConfig().safety.vision_kinematics == settings
 
