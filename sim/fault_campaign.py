@@ -729,7 +729,7 @@ class RunResult:
 class CampaignSettings:
     backend: str = "fake"
     max_duration: float | None = None  # default: 120 s fake, 3 s sim, 5 s sim energy scenario
-    latest_fault: float | None = None  # default: 45 s fake, 1.5 s sim (energy: after energy-on)
+    latest_fault: float | None = None  # default: 45 s fake, 1.5 s sim, 1 s after energy-on
     tree: Path = TREE  # the dissection scenario's tree
     keep: Path | None = None  # keep every run's directory under here
     scenario: str | None = None  # SCENARIOS; default: dissection fake, mixed sim
@@ -768,7 +768,11 @@ def run_one(index: int, seed: int, settings: CampaignSettings, trees: Mapping[bo
     scenario = scenario or scenario_of(settings, index)
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
     config = _config(settings, scenario)
-    latest = settings.latest_fault or (45.0 if settings.backend == "fake" else 1.5)
+    # Energy runs time faults from the first energy-on and now cut as they go: the boundary
+    # moves and the 2 mm interlock may end a run 1.3 s after it (seed 3, run 3), so their faults
+    # fall within the first activation (its 1 s continuous cap).
+    latest = settings.latest_fault or (45.0 if settings.backend == "fake"
+                                       else 1.0 if scenario == "energy" else 1.5)
     if plan is None:
         plan = draw_plan(rng, latest=latest)
     rogue = any(i.kind == "rogue_energy" for i in plan)
