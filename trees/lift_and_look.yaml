@@ -34,6 +34,9 @@ root:
             - sequence:
                 name: lifted_free
                 children:
+                  - skill: wait              # the sac settles (or drapes) once lifted
+                    name: let_it_settle
+                    params: {duration: 0.5 s}
                   - timeout:
                       duration: 3 s
                       child:
