@@ -362,6 +362,18 @@ class SimWorld:
             self.data.eq_active[self.attachment_eq[k]] = 0
         else:
             self.model.tendon_limited[self.attachment_tendon[k]] = 0
+        # The bed shows where the attachment was when it was cut: under its strand, between the
+        # sac's edge and the anchor. At the vertex's rest position instead, it lay up to the
+        # pull's travel away from the edge, which then still lay beside plain liver and looked
+        # attached to perception after every attachment was cut (seed 11).
+        # (A precut attachment, cut before the first step, keeps its patch where it rests.)
+        if record:
+            vertex = self.data.xpos[self.vertex_bodies[self.anatomy.boundary[k]]]
+            middle = 0.5 * (vertex + self.anchors[k])
+            centre = np.array([0.0, 0.0, -self.anatomy.liver_radius])
+            radial = (middle - centre) / np.linalg.norm(middle - centre)
+            self.model.geom_pos[self.bed_geoms[k]] = centre + radial * (
+                self.anatomy.liver_radius + 0.00005)
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
         if record:
             self.cut_events.append(CutEvent(self.time, k, where.copy()))
