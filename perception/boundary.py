@@ -443,7 +443,10 @@ def _extract(
     if kept.size == 0:
         return replace(
             partial, bed_trimmed_points=n_bed,
-            error="the gallbladder's contour lies only beside liver bed: no attachment left",
+            error=("the gallbladder's contour lies only beside liver bed: no attachment left"
+                   if not n_hidden else
+                   f"the gallbladder's visible contour lies only beside liver bed ({n_hidden} "
+                   "contour px hidden by instruments may hide attachments)"),
         )
     boundary_pixels = contour[kept]
     boundary_points = contour_xyz[kept]

@@ -264,6 +264,9 @@ class SceneQuality:
     #: of the boundary points, how many were carried from earlier frames because an instrument
     #: hides them now (:mod:`perception.boundary_memory`); ``boundary_points`` counts measured ones
     carried_boundary_points: int = 0
+    #: fraction of the gallbladder's contour hidden by instruments: a boundary missing from a
+    #: Scene with much of it hidden may be hidden, not gone
+    occluded_contour_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mask_confidence", MappingProxyType(dict(self.mask_confidence)))

@@ -523,7 +523,10 @@ class PerceptionPipeline:
             measured.boundary_pixels if measured is not None else np.zeros((0, 2)),
             occluders,
         )
+        occluded = (boundary.occluded_points / boundary.contour_points
+                    if boundary is not None and boundary.contour_points else 0.0)
         quality = SceneQuality(
+            occluded_contour_fraction=float(occluded),
             carried_boundary_points=merged.carried,
             boundary_points=measured.boundary_count if measured is not None else 0,
             skeleton_points=boundary.skeleton_count if boundary is not None else 0,

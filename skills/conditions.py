@@ -6,7 +6,8 @@ guards on every tick, returning the values it decided on so a trip in the audit 
 * ``boundary_linear(max_deviation)`` — the boundary is nearly straight; a re-tensioning
   decision (``selector: [boundary_linear, pull_until_linear]``).
 * ``separated(min_points, frames)`` — the gallbladder is off the liver: the Scene has had
-  fewer than ``min_points`` boundary points for ``frames`` consecutive Scenes.
+  fewer than ``min_points`` boundary points for ``frames`` consecutive Scenes, none of them
+  with more than ``max_occluded`` of the gallbladder's contour hidden by instruments.
 * ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
   boundary polyline (of the last ``recent`` seconds of Scenes: cutting removes the boundary
   under the hook).
@@ -95,6 +96,10 @@ class BoundaryLinear(Condition[BoundaryLinearParams]):
 class SeparatedParams(_Params):
     min_points: int = Field(default=5, ge=1)
     frames: int = Field(default=3, ge=1, le=100)
+    max_occluded: float = Field(
+        default=0.05, ge=0.0, le=1.0,
+        description="a Scene with more of the gallbladder's contour hidden by instruments is "
+                    "no evidence of separation")
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
 
@@ -118,15 +123,22 @@ class Separated(Condition[SeparatedParams]):
         if problem is not None or scene is None:
             return ConditionResult(False, str(problem), {"frames": self._count})
         points = int(finite_points(scene.boundary_points).shape[0])
+        hidden = float(scene.quality.occluded_contour_fraction)
+        # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated" with
+        # four attachments left, beside the forceps and the hook, the rest of the edge beside bed.
+        gone = points < self.params.min_points and hidden <= self.params.max_occluded
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
-            self._count = self._count + 1 if points < self.params.min_points else 0
-        values = {"boundary_points": points, "frames": self._count}
+            self._count = self._count + 1 if gone else 0
+        values = {"boundary_points": points, "frames": self._count,
+                  "occluded_contour_fraction": round(hidden, 3)}
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
+        hidden_note = (f"; {100 * hidden:.0f} % of the contour hidden by instruments"
+                       if hidden > self.params.max_occluded else "")
         return ConditionResult(
-            False, f"{points} boundary points; fewer than {self.params.min_points} in "
-            f"{self._count} of {self.params.frames} consecutive Scenes", values)
+            False, f"{points} boundary points{hidden_note}; fewer than {self.params.min_points} "
+            f"in {self._count} of {self.params.frames} consecutive Scenes", values)
 
 
 # -------------------------------------------------------------------------- tip_near_boundary

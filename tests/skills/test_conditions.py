@@ -69,6 +69,33 @@ def test_separated_needs_consecutive_scenes_without_a_boundary() -> None:
     assert not separated.check(rig.runtime).ok
 
 
+def test_a_boundary_hidden_by_instruments_is_not_separation() -> None:
+    """Twin seed 11: the attachments left lay under the forceps and the hook, the rest of the
+    edge beside liver bed; the Scene had no boundary and the run called it separated."""
+    hidden = {"fraction": 0.2}
+
+    def build(t: float, rig: object) -> Scene:
+        scene = make_scene(t, latency=LATENCY)
+        quality = dataclasses.replace(scene.quality,
+                                      occluded_contour_fraction=hidden["fraction"])
+        return dataclasses.replace(scene, boundary_points=np.zeros((0, 3)), quality=quality)
+
+    rig = rig_serving(build)
+    separated = Separated(SeparatedParams(min_points=5, frames=2))
+    for _ in range(4):
+        rig.clock.advance(0.1)
+        rig.runtime.refresh_scene()
+        result = separated.check(rig.runtime)
+        assert not result.ok
+    assert "20 % of the contour hidden by instruments" in result.reason
+    hidden["fraction"] = 0.0  # the instruments moved away: the boundary is gone indeed
+    for _ in range(2):
+        rig.clock.advance(0.1)
+        rig.runtime.refresh_scene()
+        result = separated.check(rig.runtime)
+    assert result.ok
+
+
 def test_separated_is_never_concluded_from_a_stale_scene() -> None:
     empty = lambda t, r: dataclasses.replace(make_scene(t - 1.0, latency=0.0),  # noqa: E731
                                              boundary_points=np.zeros((0, 3)))
