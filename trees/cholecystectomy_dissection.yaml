@@ -10,7 +10,6 @@ description: Grasp and pull with the FBF, then dissect with the PCH until separa
 include:
   grasp_and_pull: grasp_and_pull.yaml
   dissect_round: dissect_round.yaml
-  lift_and_look: lift_and_look.yaml
 
 root:
   sequence:
@@ -122,9 +121,6 @@ root:
                                             params: {max_age: 300 ms, min_points: 5, new: true}
                                       - subtree: grasp_and_pull
                           - subtree: dissect_round
-                          # A sac cut free still lies on the liver: lift it and look
-                          # (lift_and_look.yaml), after a round as after a failed one.
-                          - subtree: lift_and_look
                     # The boundary vanished (the last attachments were cut, possibly in the
                     # middle of a round): look at the next Scene; if the boundary is still gone
                     # this pass ends, and `until` counts the Scenes without one. A boundary
@@ -154,7 +150,6 @@ root:
                                 skill: retract
                                 name: back_off_hook
                                 params: {arm: psm1, distance: 3 mm, along: "-z", speed: 5 mm/s}
-                          - subtree: lift_and_look
                           - timeout:
                               duration: 3 s
                               child:
