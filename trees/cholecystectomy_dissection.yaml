@@ -39,7 +39,35 @@ root:
             sequence:
               name: prepare
               children:
-                - subtree: grasp_and_pull
+                # A grasp that tears during the pull (twin seed 20, at 19 mm) ended the run:
+                # open and lift the empty jaws and grasp and pull once more.
+                - retry:
+                    name: grasp_and_pull_attempts
+                    attempts: 2
+                    recovery:
+                      sequence:
+                        name: recover_torn_grasp
+                        children:
+                          - timeout:
+                              duration: 5 s
+                              child:
+                                skill: release
+                                name: open_torn_jaws
+                                params: {arm: psm2, open_angle: 60 deg}
+                          - timeout:
+                              duration: 10 s
+                              child:
+                                skill: retract
+                                name: lift_torn_forceps
+                                params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
+                          - timeout:
+                              duration: 3 s
+                              child:
+                                skill: wait_for_scene
+                                name: view_after_tear
+                                params: {max_age: 300 ms, min_points: 5, new: true}
+                    child:
+                      subtree: grasp_and_pull
                 - timeout:
                     duration: 20 s
                     child:

@@ -111,6 +111,25 @@ def test_cholecystectomy_dissection_runs_to_separation_and_retracts() -> None:
 
 
 
+def test_a_grasp_torn_in_the_first_pull_is_taken_again() -> None:
+    rig, _ = rig_for("cholecystectomy_dissection.yaml")
+    rig.start()
+    rig.tick_until(lambda r: any(e["node"].endswith("pull_straight")
+                                 for e in r.named("node.start")), max_ticks=2000)
+    rig.arms["psm2"].jaw.holding_tissue = False  # the grasp tears mid-pull
+    rig.tick_until(lambda r: any(e["node"].endswith("open_torn_jaws")
+                                 for e in r.named("node.start")), max_ticks=2000)
+    rig.arms["psm2"].jaw.holding_tissue = True  # the new bite holds
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=3000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    pulls = [e for e in rig.named("node.end") if e["node"].endswith("pull_straight")]
+    assert pulls[0]["reason"] == "failed"
+    assert "grasp lost" in pulls[0]["detail"]
+    assert pulls[1]["reason"] == "succeeded"
+    assert [e["attempt"] for e in rig.named("retry.failed_attempt")
+            if e["node"].endswith("grasp_and_pull_attempts")] == [1]
+
+
 def test_a_grasp_lost_before_a_round_is_grasped_again_first() -> None:
     rig, _ = rig_for("cholecystectomy_dissection.yaml")
     rig.start()
