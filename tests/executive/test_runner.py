@@ -48,6 +48,9 @@ def test_a_tick_that_overruns_its_deadline_is_logged() -> None:
 
 def test_sigint_takes_the_abort_path() -> None:
     rig = Rig.from_yaml(RUNNING)
+    # What the process had before (SIG_IGN when launched in the background by a shell without
+    # job control, the default handler otherwise): the runner puts back whatever it found.
+    before = signal.getsignal(signal.SIGINT)
 
     def interrupt(runner: Runner) -> None:
         if runner.stats.ticks == 5:
@@ -58,7 +61,7 @@ def test_sigint_takes_the_abort_path() -> None:
     assert final is RunState.ABORTED
     (abort,) = [e for e in rig.named("operator.command") if e["command"] == "abort"]
     assert abort["source"] == "signal"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_a_monitor_trip_is_a_latched_fault_before_the_tree_ticks() -> None:
