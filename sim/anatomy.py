@@ -93,6 +93,14 @@ class Anatomy:
         centre = np.array([0.0, 0.0, -self.liver_radius])
         return float(np.linalg.norm(np.asarray(p, dtype=np.float64) - centre) - self.liver_radius)
 
+    def on_liver(self, p: npt.ArrayLike, lift: float = 0.0) -> tuple[FloatArray, FloatArray]:
+        """The liver surface point radially below (or above) world point ``p``, raised by
+        ``lift``, and the surface's outward normal there."""
+        centre = np.array([0.0, 0.0, -self.liver_radius])
+        offset = np.asarray(p, dtype=np.float64) - centre
+        normal = offset / np.linalg.norm(offset)
+        return centre + normal * (self.liver_radius + lift), normal
+
     @property
     def centre(self) -> FloatArray:
         """Centre of the gallbladder's footprint on the liver."""

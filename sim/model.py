@@ -47,14 +47,15 @@ def _mj_camera_axes(rotation: np.ndarray) -> str:
     return _fmt(np.concatenate([rotation[:, 0], -rotation[:, 1]]))
 
 
+#: Liver-bed patches float this far above the liver surface, so they render over it.
+BED_LIFT = 0.00005
+
+
 def _bed_patches(anatomy: Anatomy, radius: float) -> str:
     """One thin disc per attachment on the liver, hidden until its attachment is cut."""
     out = []
-    centre = np.array([0.0, 0.0, -anatomy.liver_radius])
     for k, vid in enumerate(anatomy.boundary):
-        p = anatomy.points[vid].copy()
-        normal = (p - centre) / np.linalg.norm(p - centre)
-        on_surface = centre + normal * (anatomy.liver_radius + 0.00005)
+        on_surface, normal = anatomy.on_liver(anatomy.points[vid], BED_LIFT)
         out.append(
             f'<geom name="bed_{k}" type="cylinder" size="{radius:.6g} 0.00005" '
             f'pos="{_fmt(on_surface)}" zaxis="{_fmt(normal)}" material="liver_bed" '

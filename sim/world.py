@@ -39,7 +39,7 @@ from executive.geometry import Pose
 from sim.anatomy import Anatomy, generate
 from sim.config import SimConfig
 from sim.esu import SimEnergyUnit
-from sim.model import VISIBLE_GROUP, build_model
+from sim.model import BED_LIFT, VISIBLE_GROUP, build_model
 from sim.psm import SimPSM
 
 FloatArray = npt.NDArray[np.float64]
@@ -369,11 +369,8 @@ class SimWorld:
         # (A precut attachment, cut before the first step, keeps its patch where it rests.)
         if record:
             vertex = self.data.xpos[self.vertex_bodies[self.anatomy.boundary[k]]]
-            middle = 0.5 * (vertex + self.anchors[k])
-            centre = np.array([0.0, 0.0, -self.anatomy.liver_radius])
-            radial = (middle - centre) / np.linalg.norm(middle - centre)
-            self.model.geom_pos[self.bed_geoms[k]] = centre + radial * (
-                self.anatomy.liver_radius + 0.00005)
+            self.model.geom_pos[self.bed_geoms[k]] = self.anatomy.on_liver(
+                0.5 * (vertex + self.anchors[k]), BED_LIFT)[0]
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
         if record:
             self.cut_events.append(CutEvent(self.time, k, where.copy()))

@@ -255,12 +255,12 @@ class HookClearOfForceps(Condition[HookClearOfForcepsParams]):
         if hook is None or forceps is None:
             missing = p.hook_arm if hook is None else p.forceps_arm
             return ConditionResult(False, f"arm {missing!r} is not configured")
-        hooks, jaws = [hook], [forceps]
-        scene, problem = _fresh(runtime, p.max_age)
-        if p.use_tracks and problem is None and scene is not None:
-            hooks += _tracked_points(scene, p.hook_instrument)
-            jaws += _tracked_points(scene, p.forceps_instrument)
-        distance = min(float(np.linalg.norm(a - b)) for a in hooks for b in jaws)
+        if p.use_tracks:
+            hooks = tool_points(runtime, p.hook_arm, p.hook_instrument, p.max_age)
+            jaws = tool_points(runtime, p.forceps_arm, p.forceps_instrument, p.max_age)
+        else:
+            hooks, jaws = hook.reshape(1, 3), forceps.reshape(1, 3)
+        distance = float(np.linalg.norm(hooks[:, None, :] - jaws[None, :, :], axis=2).min())
         values: dict[str, Any] = {"distance_mm": distance * 1e3,
                                   "min_distance_mm": p.min_distance * 1e3,
                                   "points": [len(hooks), len(jaws)]}

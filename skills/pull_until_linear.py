@@ -193,10 +193,13 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
                 f"{deviation * 1e3:.2f} mm ≥ {self.params.max_deviation * 1e3:.2f} mm "
                 f"after {self._summary()}"
             )
-        self._pulled += self.params.step
-        goal = Pose(self._start.position + self._direction * self._pulled,
-                    self._start.rotation)
+        return self._move_to(arm, self._pulled + self.params.step)
+
+    def _move_to(self, arm: ArmHandle, pulled: float) -> Status:
+        """Servo to ``pulled`` metres along the pull direction from the start (checked first)."""
+        goal = Pose(self._start.position + self._direction * pulled, self._start.rotation)
         arm.driver.check_target(goal)
+        self._pulled = pulled
         self._goal = goal
         self._moving = True
         arm.servo_cp(goal, max_speed=self.params.speed)
@@ -206,13 +209,7 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         assert self._best is not None
         self._returning = True
         self._return_why = why
-        self._pulled = self._best[1]
-        goal = Pose(self._start.position + self._direction * self._pulled, self._start.rotation)
-        arm.driver.check_target(goal)
-        self._goal = goal
-        self._moving = True
-        arm.servo_cp(goal, max_speed=self.params.speed)
-        return Status.RUNNING
+        return self._move_to(arm, self._best[1])
 
     def _judge_return(self, deviation: float) -> Status:
         """At the best pull distance again: accept on the median of ``settle_frames`` Scenes."""
