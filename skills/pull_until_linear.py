@@ -26,7 +26,11 @@ deviation of the boundary is below 0.5 mm". Here:
   lowest reading and the skill succeeds if the median of ``settle_frames`` new Scenes there is
   below ``accept_deviation`` (and fails, saying so, if not; at the cap it goes back even when
   the lowest reading was above ``accept_deviation``, so a failed pull does not leave the
-  forceps its whole ``max_total`` further on). Tissue does not always straighten
+  forceps its whole ``max_total`` further on); with ``plateau_steps`` set too, it goes back
+  as well when the last ``plateau_steps`` steps lowered the best reading by less than
+  ``plateau_gain`` and that best is below ``accept_deviation``: tension that no longer
+  straightens the boundary only brings the tear nearer (twin seed 20 read 0.57-0.60 mm for
+  its last six steps and tore at 19 mm). Tissue does not always straighten
   to the paper's 0.5 mm: in the twin the deviation bottoms out at 0.4-1 mm on many seeds and
   rises past the bottom as the tension bows the boundary the other way; a pull that goes on to
   its cap leaves it worse than at its best. ``None`` (the default) keeps the paper's rule;
@@ -80,6 +84,12 @@ class PullUntilLinearParams(BaseModel):
                               description="a step this far above the best seen is past it")
     overshoot_steps: int = Field(default=2, ge=1, le=10,
                                  description="consecutive steps past the best: go back")
+    plateau_steps: int | None = Field(
+        default=None, ge=1, le=20,
+        description="steps that lowered the best by under plateau_gain: go back and accept "
+                    "(with accept_deviation; None: off)")
+    plateau_gain: Length = Field(default=0.00005, gt=0,
+                                 description="what plateau_steps steps must gain to go on")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
     tolerance: Length = Field(default=0.0003, gt=0, description="a step counts as reached")
     boundary_lost_frames: int = Field(default=3, ge=1)
@@ -113,6 +123,7 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         self._recent: deque[float] = deque(maxlen=self.params.outlier_window)
         self._best: tuple[float, float] | None = None  # (deviation, pulled) of the lowest step
         self._past_best = 0
+        self._best_after_step: list[float] = []  # the best reading after each judged step
         self._returning = False
         self._at_best: list[float] = []
         self._return_why = ""
@@ -178,6 +189,7 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
             self._past_best += 1
         else:
             self._past_best = 0
+        self._best_after_step.append(self._best[0])
         at_cap = self._pulled + self.params.step > self.params.max_total + 1e-9
         # At the cap it goes back to its best whatever that was, and fails there if it is not
         # good enough: a failed re-tension left the forceps its whole max_total further on, round
@@ -185,8 +197,10 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         # would be accepted; otherwise the pull goes on and may still improve.
         past = (self._past_best >= self.params.overshoot_steps
                 and self._best[0] < (self.params.accept_deviation or 0.0))
-        if self.params.accept_deviation is not None and (at_cap or past):
-            return self._return_to_best(arm, "cap reached" if at_cap else "past its best")
+        plateau = self._on_plateau()
+        if self.params.accept_deviation is not None and (at_cap or past or plateau):
+            why = "cap reached" if at_cap else "past its best" if past else "on a plateau"
+            return self._return_to_best(arm, why)
         if at_cap:
             return self.fail(
                 f"max_total {self.params.max_total * 1e3:.1f} mm reached with deviation "
@@ -194,6 +208,16 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
                 f"after {self._summary()}"
             )
         return self._move_to(arm, self._pulled + self.params.step)
+
+    def _on_plateau(self) -> bool:
+        """The last ``plateau_steps`` steps gained under ``plateau_gain``, at an acceptable best."""
+        n = self.params.plateau_steps
+        history = self._best_after_step
+        if n is None or self.params.accept_deviation is None or len(history) <= n:
+            return False
+        if history[-1] >= self.params.accept_deviation:
+            return False  # not good enough to stop at: more tension may still straighten it
+        return history[-1 - n] - history[-1] < self.params.plateau_gain
 
     def _move_to(self, arm: ArmHandle, pulled: float) -> Status:
         """Servo to ``pulled`` metres along the pull direction from the start (checked first)."""

@@ -59,7 +59,8 @@ root:
                           # tension round after round until the grasp tore (twin seed 12).
                           params: {arm: psm2, along: "-z", max_deviation: 0.5 mm, max_total: 5 mm,
                                    outlier: 6 mm, outlier_jump: 1.5 mm, accept_deviation: 1 mm,
-                                   overshoot: 0.3 mm, overshoot_steps: 2}
+                                   overshoot: 0.3 mm, overshoot_steps: 2, plateau_steps: 3,
+                                   plateau_gain: 0.05 mm}
                     # The extra pull could not bring it under 0.5 mm (what remains of the boundary
                     # after a round is shorter and held at its cut end): still straight enough to
                     # cut along, the same 1 mm that decides whether to re-tension at all.

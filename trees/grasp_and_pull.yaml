@@ -133,3 +133,8 @@ root:
                   accept_deviation: 1 mm
                   overshoot: 0.3 mm
                   overshoot_steps: 2
+                  # Three steps that lowered the best by under 0.05 mm, with that best below
+                  # 1 mm: more tension no longer straightens it and only brings the tear nearer
+                  # (twin seed 20 read 0.57-0.60 mm for six steps and tore at 19 mm).
+                  plateau_steps: 3
+                  plateau_gain: 0.05 mm

@@ -233,3 +233,49 @@ def test_without_accept_deviation_the_papers_rule_pulls_to_the_cap() -> None:
                       LiveScenes(tissue(v_shaped(0.0008, 0.004)))))
     assert rig.state is RunState.FAILED
     assert end_of(rig)["detail"].startswith("max_total 8.0 mm reached")
+
+
+# A plateau: tension that no longer straightens the boundary only brings the tear nearer (twin
+# seed 20 read 0.57-0.60 mm for its last six steps and tore at 19 mm).
+PLATEAU = {**ACCEPT, "plateau_steps": 3, "plateau_gain": "0.05 mm"}
+
+
+def levels_off(at: float, pulled_to: float) -> Callable[[float], float]:
+    """Straightens 0.3 mm per mm from 1.5 mm until it reads ``at``, then stays there."""
+    return lambda pulled: max(at, 0.0015 - 0.3 * pulled) if pulled < pulled_to else at
+
+
+def test_on_a_plateau_below_accept_deviation_the_pull_stops_and_returns_to_its_best() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", PLATEAU),
+                      LiveScenes(tissue(levels_off(0.0006, 1.0)))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("boundary accepted: on a plateau, back at the best pull 3.0 mm")
+    # three steps that gained nothing, then back; not on to the 10 mm cap
+    deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
+    assert abs(deepest - 0.006) < 1e-6
+    assert abs(START_Z - camera_tip(rig, "psm2")[2] - 0.003) < 1e-4
+
+
+def test_a_plateau_above_accept_deviation_is_pulled_on() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", PLATEAU),
+                      LiveScenes(tissue(levels_off(0.0012, 1.0)))))
+    assert rig.state is RunState.FAILED
+    deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
+    assert abs(deepest - 0.010) < 1e-6  # more tension might still have straightened it
+    assert end_of(rig)["detail"].startswith("cap reached, back at the best pull")
+
+
+def test_a_slow_steady_descent_is_no_plateau() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear", PLATEAU),
+                      LiveScenes(tissue(lambda pulled: 0.0009 - 0.1 * pulled))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert end_of(rig)["detail"].startswith("boundary linear")
+
+
+def test_plateau_steps_without_accept_deviation_keeps_the_papers_rule() -> None:
+    rig = run(holding(one_skill_tree("pull_until_linear",
+                                     {**PULL, "max_total": "8 mm", "plateau_steps": 3}),
+                      LiveScenes(tissue(levels_off(0.0006, 1.0)))))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("max_total 8.0 mm reached")
