@@ -12,6 +12,19 @@ jaws of an open grasper (the FBF's ``Center``) has tissue under it, centimetres 
 jaws: the plain window median lifts it onto that tissue. With the mask, a window with fewer
 than ``min_own_fraction`` own pixels (or fewer than ``min_valid``) is NaN — the keypoint is not
 on the instrument's visible surface, so the cloud cannot measure it and the tracker coasts.
+
+Given a ``prior`` (the keypoint's confirmed track, predicted to the frame), a window whose
+robust median lies more than ``prior_layer`` in depth from the prior is read as two layers of
+the same tool, and the layer at the prior's depth is measured, when it has ``min_valid``
+points. The window median keeps the majority layer, and a keypoint at a depth step of its own
+tool loses to the part in front of it: in the twin, with the hook leaned far over, most of
+PCH RightScrewTop's window was the shaft's rim, 12–17 mm nearer the camera than the screw
+under the keypoint's pixel; lifted there, the only confirmed keypoint moved the believed tip
+as far and the vision/kinematics monitor stopped the run (seed 24). This is nearest-neighbour
+association of the measurement with the track, among the depths the window actually holds:
+a layer that is not there is never made up, and without a prior (no confirmed track) the
+window median decides as before. Cutting the window to the depth of the keypoint's own pixel
+instead fails where that pixel is the outlier.
 """
 
 from __future__ import annotations
@@ -48,6 +61,13 @@ class LiftingParams(BaseModel):
         le=1.0,
         description="with an instrument mask: fewest own-mask pixels, as a fraction of the "
         "window, for a result (a keypoint between open jaws has none)",
+    )
+
+    prior_layer: float = Field(
+        0.003,
+        gt=0.0,
+        description="with a prior: a window median this far in depth from it is a second layer, "
+        "and the points within this depth of the prior are measured instead, metres",
     )
 
     @field_validator("window")
@@ -90,16 +110,29 @@ def _robust_median(points: FloatArray, params: LiftingParams) -> FloatArray:
     return np.asarray(np.median(inliers, axis=0), dtype=np.float64)
 
 
+def _at_prior_layer(
+    points: FloatArray, lifted: FloatArray, prior: FloatArray, params: LiftingParams
+) -> FloatArray:
+    """``lifted``, or the robust median of the window's layer at the prior's depth (see above)."""
+    if not np.isfinite(lifted).all() or abs(lifted[2] - prior[2]) <= params.prior_layer:
+        return lifted
+    layer = points[np.abs(points[:, 2] - prior[2]) <= params.prior_layer]
+    at_prior = _robust_median(layer, params)
+    return at_prior if np.isfinite(at_prior).all() else lifted
+
+
 def lift_point(
     uv: npt.ArrayLike,
     cloud: FloatArray,
     params: LiftingParams | None = None,
     *,
     mask: npt.ArrayLike | None = None,
+    prior: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """The robust 3D position under pixel ``uv = (u, v)``; NaN (3,) when it cannot be measured."""
+    priors = None if prior is None else np.asarray(prior, dtype=np.float64).reshape(1, 3)
     lifted: FloatArray = lift_points(np.asarray(uv, dtype=np.float64).reshape(1, 2), cloud, params,
-                                     mask=mask)
+                                     mask=mask, priors=priors)
     return np.asarray(lifted[0], dtype=np.float64)
 
 
@@ -109,10 +142,13 @@ def lift_points(
     params: LiftingParams | None = None,
     *,
     mask: npt.ArrayLike | None = None,
+    priors: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """Lift (K, 2) pixel coordinates (u right, v down; NaN = not detected) to (K, 3) metres.
 
     ``mask``: H×W bool of the instrument's own pixels; when given, only those are measured.
+    ``priors``: (K, 3) expected positions (confirmed tracks predicted to the frame; NaN rows =
+    none); a window of two layers is measured at the prior's (module docstring).
     Rows are NaN for undetected keypoints, points outside the image, a cloud that is not H×W×3,
     a mask of another shape, windows with fewer than ``min_valid`` inliers, or (with a mask)
     fewer than ``min_own_fraction`` own pixels.
@@ -129,6 +165,12 @@ def lift_points(
         own = np.asarray(mask, dtype=bool)
         if own.shape != (h, w):
             return out
+    prior_rows: FloatArray | None = None
+    if priors is not None:
+        prior_rows = np.asarray(priors, dtype=np.float64)
+        if prior_rows.shape != (uv.shape[0], 3):
+            raise ValueError(f"priors must be ({uv.shape[0]}, 3) like the points, "
+                             f"got {prior_rows.shape}")
     half = params.window // 2
     for i, (u_f, v_f) in enumerate(uv):
         if not (np.isfinite(u_f) and np.isfinite(v_f)):
@@ -138,4 +180,6 @@ def lift_points(
             continue
         points = _window_points(cloud, u, v, half, own, params.min_own_fraction)
         out[i] = _robust_median(points, params)
+        if prior_rows is not None and np.isfinite(prior_rows[i]).all():
+            out[i] = _at_prior_layer(points, out[i], prior_rows[i], params)
     return out

@@ -498,7 +498,7 @@ class PerceptionPipeline:
 
         t = time.perf_counter()
         detections = self._stage("keypoints", errors, self._detect, frame)
-        pixels, points = self._lift(detections, cloud, own_masks)
+        pixels, points = self._lift(detections, cloud, own_masks, frame.stamp)
         timings["keypoints"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -643,13 +643,15 @@ class PerceptionPipeline:
         detections: KeypointDetections | None,
         cloud: FloatArray | None,
         own_masks: Mapping[str, BoolArray],
+        stamp: float,
     ) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
         """Keypoints onto the rectified grid and into 3D, each instrument from its own pixels.
 
         With an instrument mask (the oracle's per-tool labels, or the builtin network's single
         instrument class), a keypoint is measured only on that mask, so one between open jaws
         is NaN instead of the tissue behind them; without segmentation, the plain window
-        median.
+        median. A confirmed track's prediction picks the depth layer of a window that holds
+        two of its tool (:mod:`perception.lifting`).
         """
         pixels: dict[str, FloatArray] = {}
         points: dict[str, FloatArray] = {}
@@ -661,8 +663,12 @@ class PerceptionPipeline:
             if cloud is None:
                 points[name] = np.full((rectified.shape[0], 3), np.nan)
             else:
+                tracker = self.trackers.get(name)
+                priors = tracker.predicted(stamp) if tracker is not None else None
+                if priors is not None and priors.shape[0] != rectified.shape[0]:
+                    priors = None
                 points[name] = lift_points(rectified, cloud, self.lifting_params,
-                                           mask=own_masks.get(name))
+                                           mask=own_masks.get(name), priors=priors)
         return pixels, points
 
     def _track(

@@ -243,6 +243,17 @@ class KeypointTracker:
             missed_frames=self.missed,
         )
 
+    def predicted(self, stamp: float) -> FloatArray | None:
+        """Where a CONFIRMED track expects its keypoint at ``stamp`` (constant velocity), else None.
+
+        Read-only: the filter is not advanced. Lifting uses it to pick, of a window holding two
+        depth layers of the tool, the one the track is on (:mod:`perception.lifting`).
+        """
+        if self._kf is None or self.state != TrackState.CONFIRMED or self._stamp is None:
+            return None
+        x = self._kf.state
+        return np.asarray(x[:3] + x[3:] * max(stamp - self._stamp, 0.0), dtype=np.float64)
+
     def _start(self, stamp: float, z: FloatArray) -> None:
         P0 = np.zeros((6, 6))
         P0[:3, :3] = self._R
@@ -337,6 +348,15 @@ class InstrumentTracker:
         for name, tracker in self.keypoints.items():
             tracker.step(stamp, per_name[name])
         return self.estimate()
+
+    def predicted(self, stamp: float) -> FloatArray:
+        """(K, 3) in :data:`KEYPOINTS` order: each confirmed track's prediction, NaN rows else."""
+        out = np.full((len(self.names), 3), np.nan)
+        for i, name in enumerate(self.names):
+            position = self.keypoints[name].predicted(stamp)
+            if position is not None:
+                out[i] = position
+        return out
 
     def estimate(self) -> InstrumentEstimate:
         """The current estimate; the tip is ``None`` when the anchor track is lost or absent."""

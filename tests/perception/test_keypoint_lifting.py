@@ -106,3 +106,43 @@ def test_own_mask_fraction_and_shape() -> None:
     own[28:31, 40:43] = True  # 9 of 25
     assert np.isfinite(lift_point((40, 30), cloud, mask=own)).all()
     assert np.isnan(lift_point((40, 30), cloud, mask=own[:10])).all()  # wrong shape: NaN
+
+
+def _two_layers() -> tuple[np.ndarray, int, int]:
+    """A keypoint on a screw 100 mm away, 15 of its 25 window pixels the shaft's rim in front."""
+    cloud = _plane()
+    u, v = 40, 30
+    window = cloud[v - 2 : v + 3, u - 2 : u + 3]
+    window[:3] *= 0.085 / 0.1  # the rim: the same rays, 15 mm nearer the camera
+    return cloud, u, v
+
+
+def test_without_a_prior_the_window_median_keeps_the_majority_layer() -> None:
+    cloud, u, v = _two_layers()
+    assert abs(lift_point((u, v), cloud)[2] - 0.085) < 1e-9  # on the rim, 15 mm off
+
+
+def test_a_confirmed_tracks_prior_measures_the_layer_it_is_on() -> None:
+    cloud, u, v = _two_layers()
+    prior = _plane()[v, u] + np.array([0.0003, 0.0, 0.0012])  # predicted 1.2 mm off in depth
+    lifted = lift_point((u, v), cloud, prior=prior)
+    assert abs(lifted[2] - 0.1) < 1e-9  # on the screw, not the rim
+    # the median of the screw layer's two rows, 1.5 pixels (0.25 mm) below the keypoint's
+    np.testing.assert_allclose(lifted, (_plane()[v + 1, u] + _plane()[v + 2, u]) / 2, atol=1e-9)
+
+
+def test_a_prior_at_no_layer_of_the_window_changes_nothing() -> None:
+    cloud, u, v = _two_layers()
+    far = _plane()[v, u] * 1.2  # 20 mm behind the screw: nothing there
+    np.testing.assert_array_equal(lift_point((u, v), cloud, prior=far), lift_point((u, v), cloud))
+
+
+def test_a_prior_at_the_window_medians_layer_changes_nothing() -> None:
+    cloud, u, v = _two_layers()
+    rim = lift_point((u, v), cloud)
+    np.testing.assert_array_equal(lift_point((u, v), cloud, prior=rim + 0.001), rim)
+
+
+def test_priors_of_another_shape_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"priors must be \(2, 3\)"):
+        lift_points(np.zeros((2, 2)), _plane(), priors=np.zeros((3, 3)))

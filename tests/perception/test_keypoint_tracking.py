@@ -301,3 +301,37 @@ def test_bias_uses_only_measured_tips_and_follows_a_drift() -> None:
     estimator.reset()
     assert estimator.estimate.bias is None
     assert estimator.estimate.samples == 0
+
+
+def test_only_a_confirmed_track_predicts_and_prediction_does_not_advance_the_filter() -> None:
+    tracker = KeypointTracker("Center", TrackingParams(confirm_hits=3))
+    assert tracker.predicted(0.0) is None  # no track yet
+    velocity = np.array([0.01, 0.0, 0.0])  # 10 mm/s
+    for i in range(2):
+        tracker.step(i * DT, START + velocity * i * DT)
+    assert tracker.state is TrackState.TENTATIVE
+    assert tracker.predicted(2 * DT) is None  # not trusted yet
+    for i in range(2, 30):
+        tracker.step(i * DT, START + velocity * i * DT)
+    last = 29 * DT
+    before = tracker.track
+    assert before is not None
+    expected = START + velocity * (last + 0.1)
+    predicted = tracker.predicted(last + 0.1)
+    assert predicted is not None
+    assert np.linalg.norm(predicted - expected) < 2e-4
+    after = tracker.track
+    assert after is not None
+    np.testing.assert_array_equal(after.position, before.position)  # read-only
+
+
+def test_an_instruments_predictions_are_nan_where_no_track_is_confirmed() -> None:
+    tracker = InstrumentTracker(Instrument.FBF, TrackingParams(confirm_hits=2))
+    names = KEYPOINTS[Instrument.FBF]
+    measured = {names[0]: START}
+    for i in range(3):
+        tracker.update(i * DT, measured)
+    predicted = tracker.predicted(3 * DT)
+    assert predicted.shape == (len(names), 3)
+    np.testing.assert_allclose(predicted[0], START, atol=1e-6)
+    assert np.isnan(predicted[1:]).all()
