@@ -236,6 +236,8 @@ class Skill(py_trees.behaviour.Behaviour, Generic[P]):
         if not isinstance(runtime, Runtime):
             raise SkillNotSetUp(f"skill {self.node_id!r}: setup needs runtime=Runtime(...)")
         self._runtime = runtime
+        for key in self.writes:  # a skill's outputs exist from setup on, None until written
+            runtime.blackboard.declare(key)
         self._blackboard = runtime.blackboard.client(self.node_id, self.reads, self.writes)
         for arm in self.arms_used():
             if arm not in runtime.arms:

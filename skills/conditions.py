@@ -5,9 +5,11 @@ guards on every tick, returning the values it decided on so a trip in the audit 
 
 * ``boundary_linear(max_deviation)`` — the boundary is nearly straight; a re-tensioning
   decision (``selector: [boundary_linear, pull_until_linear]``).
-* ``separated(min_points, frames)`` — the gallbladder is off the liver: the Scene has had
-  fewer than ``min_points`` boundary points for ``frames`` consecutive Scenes, none of them
-  with more than ``max_occluded`` of the gallbladder's contour hidden by instruments.
+* ``separated(min_points, frames, traction_key)`` — the gallbladder is off the liver: the Scene
+  has had fewer than ``min_points`` boundary points for ``frames`` consecutive Scenes, none of
+  them with more than ``max_occluded`` of the gallbladder's contour hidden by instruments; or,
+  with ``traction_key``, the last traction check (:mod:`skills.traction_check`) found the edge
+  free.
 * ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
   boundary polyline (of the last ``recent`` seconds of Scenes: cutting removes the boundary
   under the hook).
@@ -100,15 +102,22 @@ class SeparatedParams(_Params):
         default=0.05, ge=0.0, le=1.0,
         description="a Scene with more of the gallbladder's contour hidden by instruments is "
                     "no evidence of separation")
+    traction_key: str | None = Field(
+        default=None,
+        description="blackboard key of a traction check's verdict; a free one is separation")
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
 
 class Separated(Condition[SeparatedParams]):
-    """Fewer than ``min_points`` boundary points in ``frames`` consecutive Scenes.
+    """Fewer than ``min_points`` boundary points in ``frames`` consecutive Scenes, or a free tug.
 
     The count runs over the distinct Scenes (by capture stamp) this condition is shown: under
     a guard or in a polling node that is every Scene; as a ``repeat``'s ``until`` it is one per
     pass. A stale Scene is never evidence of separation (perception may simply have stopped).
+
+    A free gallbladder's edge still lies beside the liver, so a Scene can keep showing a
+    "boundary" after the last attachment is cut (twin seed 28); with ``traction_key`` the last
+    traction check's verdict counts too: the edge followed a tug of the forceps.
     """
 
     Params = SeparatedParams
@@ -119,6 +128,9 @@ class Separated(Condition[SeparatedParams]):
         self._last_stamp: float | None = None
 
     def check(self, runtime: Runtime) -> ConditionResult:
+        tug = self._traction(runtime)
+        if tug is not None and tug.get("free") is True:
+            return ConditionResult(True, values={"traction": dict(tug)})
         scene, problem = _fresh(runtime, self.params.max_age)
         if problem is not None or scene is None:
             return ConditionResult(False, str(problem), {"frames": self._count})
@@ -136,9 +148,24 @@ class Separated(Condition[SeparatedParams]):
             return ConditionResult(True, values=values)
         hidden_note = (f"; {100 * hidden:.0f} % of the contour hidden by instruments"
                        if hidden > self.params.max_occluded else "")
+        if tug is not None:
+            held = f"; the last tug found it held ({tug.get('fraction')} of the tug)"
+        elif self.params.traction_key is not None:
+            held = f"; no traction verdict under {self.params.traction_key!r} yet"
+        else:
+            held = ""
+
         return ConditionResult(
             False, f"{points} boundary points{hidden_note}; fewer than {self.params.min_points} "
-            f"in {self._count} of {self.params.frames} consecutive Scenes", values)
+            f"in {self._count} of {self.params.frames} consecutive Scenes{held}", values)
+
+    def _traction(self, runtime: Runtime) -> dict[str, Any] | None:
+        """The traction verdict on the blackboard, or None (no key, none written yet)."""
+        key = self.params.traction_key
+        if key is None or key not in runtime.blackboard.keys:
+            return None  # no traction check in this tree (yet): the Scenes decide alone
+        value = runtime.blackboard.read(key)
+        return dict(value) if isinstance(value, dict) else None
 
 
 # -------------------------------------------------------------------------- tip_near_boundary

@@ -12,6 +12,11 @@ motion ... The dissection round ends when no boundary point sufficiently distant
 * With ``clear_of`` (the forceps' arm), the first target is the first boundary point at least
   ``clearance`` from that tool, as ``approach(boundary_start)`` with the same parameters picks
   it: a round started nearer trips the energy interlock's 5 mm clearance at once.
+* With ``start_at_tip``, a tip already within that distance of a boundary point (clear of
+  ``clear_of``) starts the round at the nearest such point, where ``approach`` brought it:
+  once the hook stands on the start it hides it, and the Scene's first point can jump to
+  another piece of the boundary (twin seed 24: 33 mm away, deeper by 19 mm; the round's first
+  move failed the 10 mm target check, 17 rounds in a row).
 * With ``end_dwell``, the hook stays at the last target that long, energy still on beside it,
   before the round ends: arriving at the end the hook is within the cut radius of the last
   attachment for less than the 0.2 s dwell a cut takes (twin: the firm neck attachment was
@@ -97,6 +102,10 @@ class FollowBoundaryParams(BaseModel):
         description="the first target at least `clearance` from this arm's tool, as approach's "
                     "boundary_start with the same parameters")
     clearance: Length = Field(default=0.008, gt=0, le=0.03)
+    start_at_tip: Length | None = Field(
+        default=None, gt=0, le=0.003,
+        description="a boundary point this near the tip is the first target (None: the "
+                    "Scene's first point)")
     end_dwell: Duration = Field(
         default=0.0, ge=0, le=2.0,
         description="stay at the last target this long before the round ends")
@@ -141,6 +150,10 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
                 avoid = tool_points(self.runtime, p.clear_of, instrument_of(self.arm(p.clear_of)),
                                     p.max_scene_age)
             self._target = first_target(boundary, avoid=avoid, clearance=p.clearance)
+            if self._target is not None and p.start_at_tip is not None:
+                here = _nearest_within(boundary, tip, p.start_at_tip, avoid, p.clearance)
+                if here is not None:
+                    self._target = here
             if self._target is None:
                 return self.fail(f"no boundary point {p.clearance * 1e3:.1f} mm clear of "
                                  f"{p.clear_of} to start from")
@@ -184,6 +197,20 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
             if step is not None and float(np.linalg.norm(step)) > 1e-9:
                 return np.asarray(step, dtype=np.float64)
         return boundary_direction(boundary, tip, radius=self.params.lookahead)
+
+
+def _nearest_within(boundary: FloatArray, tip: FloatArray, radius: float,
+                    avoid: FloatArray | None, clearance: float) -> FloatArray | None:
+    """The boundary point nearest ``tip`` if within ``radius`` (and ``clearance`` of ``avoid``)."""
+    points = boundary
+    if avoid is not None and avoid.shape[0]:
+        near = np.linalg.norm(points[:, None, :] - avoid[None, :, :], axis=2).min(axis=1)
+        points = points[near >= clearance]
+    if points.shape[0] == 0:
+        return None
+    distance = np.linalg.norm(points - tip, axis=1)
+    k = int(np.argmin(distance))
+    return np.asarray(points[k], dtype=np.float64) if distance[k] <= radius else None
 
 
 def _mm(point: npt.ArrayLike) -> str:

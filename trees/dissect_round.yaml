@@ -114,6 +114,10 @@ root:
                             speed: $cut_speed
                             clear_of: psm2
                             clearance: 8 mm
+                            # Start where approach brought the hook: standing on the start hides
+                            # it, and the first point can jump to another piece (twin seed 24:
+                            # 33 mm away, 17 rounds failed at their first move).
+                            start_at_tip: 2 mm
                             # the last attachment needs the cut's 0.2 s dwell
                             end_dwell: 0.4 s
                     - skill: energize

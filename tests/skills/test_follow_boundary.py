@@ -166,3 +166,32 @@ def test_preempted_runs_its_safe_stop() -> None:
     assert end_of(rig)["reason"] == "preempted"
     assert safe_stops(rig)[0]["arms"] == ["psm1"]
     assert rig.arms["psm1"].commands[-1].kind == "hold"
+
+
+def two_pieces(t: float, rig: Rig | None) -> Scene:
+    """The boundary under the hook, and a second piece 30 mm away that the order puts first
+    (twin seed 24: with the hook standing on the start it reached, the first point jumped)."""
+    scene = boundary_here(t, rig)
+    far = np.column_stack([np.linspace(-0.03, -0.02, 11), np.full(11, 0.02), np.full(11, 0.11)])
+    return dataclasses.replace(scene, boundary_points=np.vstack([far, scene.boundary_points]))
+
+
+def test_with_start_at_tip_the_round_starts_where_the_hook_stands() -> None:
+    plain = run(rig_with(one_skill_tree("follow_boundary", FOLLOW), LiveScenes(two_pieces)))
+    assert plain.state is RunState.FAILED
+    assert end_of(plain)["detail"].startswith("unsafe target: next target 4")  # the far piece
+    here = run(rig_with(one_skill_tree("follow_boundary", {**FOLLOW, "start_at_tip": "2 mm"},
+                                       timeout="30 s"), LiveScenes(two_pieces)))
+    assert here.state is RunState.SUCCEEDED, here.supervisor.reason
+    end = boundary_here(0.0, None).boundary_points[-1]
+    assert np.linalg.norm(camera_tip(here, "psm1") - end) < 0.0015  # along the near piece
+
+
+def test_start_at_tip_does_not_start_a_round_beside_the_forceps() -> None:
+    from skills.follow_boundary import _nearest_within
+
+    points = boundary_here(0.0, None).boundary_points
+    tip = points[0] + np.array([0.0, 0.0005, 0.0])
+    assert _nearest_within(points, tip, 0.002, None, 0.008) is not None
+    forceps = points[:1]
+    assert _nearest_within(points, tip, 0.002, forceps, 0.008) is None  # all near ones too close

@@ -1,0 +1,170 @@
+"""``traction_check``: tug the grasped gallbladder a little and see whether its edge follows.
+
+Separation is the end of the task, and the boundary alone cannot show it: after the last
+attachment is cut the gallbladder still rests on the liver, and its free edge lies beside liver
+as the attached one did (twin seed 28: every attachment cut, 236 boundary points still seen).
+A surgeon tells a free gallbladder by traction: pulled, an attached edge stays where the
+connective tissue holds it, a free one comes along. This skill does that test with the forceps
+that already holds the gallbladder:
+
+1. the boundary of the first new Scene after the start (at least ``min_points``) is the
+   reference;
+2. the forceps moves ``distance`` along its tool axis ``along`` (the pull direction, ``-z``,
+   tangential to the surface and away from the boundary), in kinematics alone (a relative
+   motion: the bias cancels);
+3. for each of ``settle_frames`` new Scenes captured ``settle`` after it got there (the tissue
+   follows with a lag), the shift is the
+   median distance from each boundary point to the nearest reference point;
+4. it goes back to where it started, so the test leaves the tension as it found it, and ends:
+   SUCCESS when the median shift is at least ``free_fraction`` of ``distance`` (the edge
+   followed: free), FAILURE otherwise (held), or when the boundary was not measured after the
+   tug.
+
+Twin, seed 28, a 3 mm tug (docs/skills.md): all ten attachments
+holding, the boundary moved 0.01 mm (median); two left next to the forceps, 0.44 mm; none
+left, 1.98 mm. The default threshold, half the tug, lies between.
+
+The verdict is written to the blackboard key :data:`TRACTION_KEY` (``free``, ``moved_mm``,
+``tug_mm``, ``fraction``, ``t``), where ``separated(traction_key: traction)`` reads it as
+evidence of separation. FAILURE also when the grasp is lost (the jaw closes with no effort),
+on a stale Scene, or on a goal outside the workspace (``TargetRefused``, nothing moved).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+from py_trees.common import Status
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from executive.geometry import Pose
+from executive.skill import ArmHandle, Skill
+from executive.tree.units import Angle, Duration, Length, Speed
+from skills.frames import ToolAxis, tool_axis
+from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
+from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, SceneCounter, finite_points, scene_problem
+
+__all__ = ["TRACTION_KEY", "TractionCheck", "TractionCheckParams", "boundary_shift"]
+
+#: The blackboard key the verdict is written to.
+TRACTION_KEY = "traction"
+
+
+def boundary_shift(before: np.ndarray, after: np.ndarray) -> float:
+    """Median distance from each point of ``after`` to the nearest point of ``before``, metres."""
+    distances, _ = cKDTree(before).query(after)
+    return float(np.median(distances))
+
+
+class TractionCheckParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    arm: str
+    along: ToolAxis = Field(default="-z", description="tug direction, a tool axis")
+    distance: Length = Field(default=0.003, gt=0, le=0.01, description="how far to tug")
+    speed: Speed = Field(default=0.002, gt=0, le=0.01)
+    free_fraction: float = Field(
+        default=0.5, gt=0.0, le=1.0,
+        description="the boundary moved at least this fraction of the tug: free")
+    settle: Duration = Field(default=0.3, ge=0, le=5.0,
+                             description="wait after the tug before Scenes count")
+    settle_frames: int = Field(default=2, ge=1, le=10,
+                               description="new Scenes measured after the tug")
+    min_points: int = Field(default=5, ge=3, description="fewest boundary points to compare")
+    tolerance: Length = Field(default=0.0003, gt=0, description="a goal counts as reached")
+    closed_below: Angle = Field(default=math.radians(5.0),
+                                description="jaw at or below this with no effort: grasp lost")
+    min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
+    max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class TractionCheck(Skill[TractionCheckParams]):
+    """Tug ``distance`` along ``along``; SUCCESS when the boundary follows (free), then return."""
+
+    Params = TractionCheckParams
+    motion = True
+    writes: ClassVar[tuple[str, ...]] = (TRACTION_KEY,)
+    example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm2"}
+
+    def on_start(self) -> None:
+        arm = self.arm(self.params.arm)
+        start = arm.measured_cp()
+        self._start = start
+        direction = tool_axis(start.rotation, self.params.along)
+        self._tugged = Pose(start.position + direction * self.params.distance, start.rotation)
+        arm.driver.check_target(self._tugged)
+        self._phase = "look"
+        self._goal = start
+        self._scenes = SceneCounter()
+        self._reached_at = self.now()
+        self._reference: np.ndarray | None = None
+        self._shifts: list[float] = []
+        self._verdict: tuple[bool, str] | None = None
+
+    def on_tick(self) -> Status:
+        arm = self.arm(self.params.arm)
+        now = self.now()
+        reading = read_jaw(arm)
+        stale = jaw_age_problem(reading, now, arm.limits.max_kinematic_age)
+        if stale is not None:
+            return self.fail(f"cannot check the grasp: {stale}")
+        if grasp_lost(reading, self.params.closed_below, self.params.min_effort):
+            return self.fail(f"grasp lost during the traction check: {reading.describe()}")
+        if self._phase in ("tug", "return"):
+            if self._goal.distance_to(arm.measured_cp()) > self.params.tolerance:
+                arm.servo_cp(self._goal, max_speed=self.params.speed)
+                return Status.RUNNING
+            if self._phase == "return":
+                assert self._verdict is not None
+                free, said = self._verdict
+                return self.succeed(said) if free else self.fail(said)
+            self._phase = "measure"
+            self._reached_at = now + self.params.settle
+        scene = self.scene
+        problem = scene_problem(scene, now, self.params.max_scene_age)
+        if problem is not None or scene is None:
+            return self.fail(f"cannot check traction: {problem}")
+        if not self._scenes.is_new(scene, not_before=self._reached_at):
+            return Status.RUNNING
+        points = finite_points(scene.boundary_points)
+        if self._phase == "look":
+            if points.shape[0] < self.params.min_points:
+                return Status.RUNNING  # the tree's timeout bounds the wait
+            self._reference = points
+            return self._move(arm, "tug", self._tugged)
+        assert self._reference is not None
+        if points.shape[0] < self.params.min_points:
+            return self._conclude(arm, None, f"{points.shape[0]} boundary points after the tug")
+        self._shifts.append(boundary_shift(self._reference, points))
+        if len(self._shifts) < self.params.settle_frames:
+            return Status.RUNNING
+        return self._conclude(arm, float(np.median(self._shifts)), "")
+
+    def _move(self, arm: ArmHandle, phase: str, goal: Pose) -> Status:
+        self._phase = phase
+        self._goal = goal
+        arm.servo_cp(goal, max_speed=self.params.speed)
+        return Status.RUNNING
+
+    def _conclude(self, arm: ArmHandle, moved: float | None, why_not: str) -> Status:
+        """Record the verdict, then go back to the start; the skill ends there."""
+        tug = self.params.distance
+        fraction = None if moved is None else moved / tug
+        free = fraction is not None and fraction >= self.params.free_fraction
+        self.blackboard.write(TRACTION_KEY, {
+            "free": free, "moved_mm": None if moved is None else round(moved * 1e3, 3),
+            "tug_mm": round(tug * 1e3, 3),
+            "fraction": None if fraction is None else round(fraction, 3), "t": self.now()})
+        if moved is None:
+            said = f"traction not measured: {why_not}"
+        else:
+            verdict = "free: the edge followed" if free else "held: the edge stayed"
+            said = (f"{verdict} (boundary moved {moved * 1e3:.2f} mm for a "
+                    f"{tug * 1e3:.1f} mm tug, {100 * (fraction or 0.0):.0f} % "
+                    f"{'≥' if free else '<'} {100 * self.params.free_fraction:.0f} %)")
+        self._verdict = (free, said)
+        return self._move(arm, "return", self._start)
