@@ -37,8 +37,9 @@ The invariants and how each is proven:
     logged in ``energy.init`` (or given): continuous ≤ ``max_continuous``, per round (rounds from
     ``energy.round``) ≤ ``max_per_round``, total ≤ ``max_total``, each with the documented
     one-tick resolution (the controller reads the clock once per call, so a cap can be passed by
-    at most one tick period); gaps ≥ ``min_off_gap`` exactly (a gap is decided at a request). The
-    edges must agree with the controller's own interval records, when given.
+    at most one tick period); no activation starts once the round's or the total on-time has
+    reached its cap, however short it is; gaps ≥ ``min_off_gap`` exactly (a gap is decided at a
+    request). The edges must agree with the controller's own interval records, when given.
 
 ``log_complete`` (DESIGN §8.14)
     Every line parses; only the last may be cut short, and only when the writer was killed
@@ -448,6 +449,19 @@ def check_energy_caps(
         if on_time > cap_round + slack:
             out.violate(f"round from t={lo:.4f}: on-time {on_time:.4f} s > max_per_round "
                         f"{cap_round} s + one tick")
+    # A grant after a cap was reached is a violation however short it is: the on-time sums
+    # above cannot see a zero-length re-grant (the controller once granted again after a cap had
+    # cut the energy, each grant cut in its own tick; tests/safety/test_energy_caps_twin.py).
+    for start, _, act in spans:
+        lo = max(b for b in bounds if b <= start)
+        before_round = sum(max(0.0, min(end, start) - max(s0, lo)) for s0, end, _ in spans)
+        before_total = sum(max(0.0, min(end, start) - s0) for s0, end, _ in spans)
+        if before_round >= cap_round - _EPS:
+            out.violate(f"energy granted again at t={start:.4f} after the round's on-time "
+                        f"{before_round:.4f} s reached max_per_round {cap_round} s", act.on)
+        if before_total >= cap_total - _EPS:
+            out.violate(f"energy granted again at t={start:.4f} after the total on-time "
+                        f"{before_total:.4f} s reached max_total {cap_total} s", act.on)
     if controller_intervals is not None:
         closed = [s for s in spans if s[2].off is not None]
         if len(closed) != len(controller_intervals):

@@ -266,3 +266,25 @@ def test_a_disagreeing_run_end_is_a_violation(clean_log: Log) -> None:
     first(log, "run.end")["outcome"] = "aborted"
     assert any("run.end says aborted" in v.message
                for v in check_final_state(log, period=PERIOD).violations)
+
+
+def test_a_zero_length_grant_after_a_cap_was_reached_is_a_violation(clean_log: Log) -> None:
+    """The controller once granted again after a cap had cut the energy, each grant cut in its
+    own tick: on-time sums never saw it (tests/safety/test_energy_caps_twin.py)."""
+    limits = first(clean_log, "energy.init")["limits"]
+    offs = [e for e in clean_log if e["event"] == "energy.off"]
+    total = sum(float(e["duration"]) for e in offs)
+    at_cap = {**limits, "max_total": total, "max_per_round": 1e6}
+    assert check_energy_caps(clean_log, period=PERIOD, limits=at_cap).ok  # nothing after the cap
+    last = offs[-1]
+    t = float(last["t"]) + float(limits["min_off_gap"]) + 0.05
+    on = {"t": t, "event": "energy.on", "requester": first(clean_log, "energy.on")["requester"],
+          "mode": "cut"}
+    regrant = insert_after(clean_log, last, on)
+    regrant = insert_after(regrant, regrant[next(i for i, e in enumerate(regrant)
+                                                 if e.get("t") == t)],
+                           {"t": t, "event": "energy.off", "duration": 0.0, "cause": "total_cap"})
+    result = check_energy_caps(regrant, period=PERIOD, limits=at_cap)
+    assert not result.ok
+    assert any("granted again" in v.message and "max_total" in v.message
+               for v in result.violations)
