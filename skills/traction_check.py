@@ -13,16 +13,21 @@ that already holds the gallbladder:
    tangential to the surface and away from the boundary), in kinematics alone (a relative
    motion: the bias cancels);
 3. for each of ``settle_frames`` new Scenes captured ``settle`` after it got there (the tissue
-   follows with a lag), the shift is the
-   median distance from each boundary point to the nearest reference point;
+   follows with a lag), the shift is the ``quantile`` (default the 10th percentile) of the
+   distances from each boundary point to the nearest reference point: *every* part of the edge
+   must have followed, not most of it;
 4. it goes back to where it started, so the test leaves the tension as it found it, and ends:
-   SUCCESS when the median shift is at least ``free_fraction`` of ``distance`` (the edge
-   followed: free), FAILURE otherwise (held), or when the boundary was not measured after the
-   tug.
+   SUCCESS when the median of those shifts is at least ``free_fraction`` of ``distance`` (the
+   edge followed: free), FAILURE otherwise (held), or when the boundary was not measured after
+   the tug.
 
-Twin, seed 28, a 3 mm tug (docs/skills.md): all ten attachments
-holding, the boundary moved 0.01 mm (median); two left next to the forceps, 0.44 mm; none
-left, 1.98 mm. The default threshold, half the tug, lies between.
+Twin (docs/skills.md), the 10th percentile of the shift for a 6 mm tug, as a fraction of it:
+seed 28 — free 72 %, one attachment left beside the forceps 9 %, two 7 %; seed 31 — free
+55 %, one or two left 27 %, four 18 %, none cut 3 %. The default threshold is 40 %. The median
+does not tell them apart: with two attachments left beside the forceps the rest of the sac
+moves almost as a free one would (seed 31, 3 mm tug: median 1.92 mm left, 2.29 mm free), and
+a 3 mm tug called two runs free with 27 % and 73 % cut. A shorter tug does not either: the
+connective strands have slack, and the held edge moves until they are taut.
 
 The verdict is written to the blackboard key :data:`TRACTION_KEY` (``free``, ``moved_mm``,
 ``tug_mm``, ``fraction``, ``t``), where ``separated(traction_key: traction)`` reads it as
@@ -54,10 +59,11 @@ __all__ = ["TRACTION_KEY", "TractionCheck", "TractionCheckParams", "boundary_shi
 TRACTION_KEY = "traction"
 
 
-def boundary_shift(before: np.ndarray, after: np.ndarray) -> float:
-    """Median distance from each point of ``after`` to the nearest point of ``before``, metres."""
+def boundary_shift(before: np.ndarray, after: np.ndarray, quantile: float = 0.5) -> float:
+    """The ``quantile`` of the distances from each point of ``after`` to the nearest point of
+    ``before``, metres (0.5: the median)."""
     distances, _ = cKDTree(before).query(after)
-    return float(np.median(distances))
+    return float(np.quantile(distances, quantile))
 
 
 class TractionCheckParams(BaseModel):
@@ -65,11 +71,14 @@ class TractionCheckParams(BaseModel):
 
     arm: str
     along: ToolAxis = Field(default="-z", description="tug direction, a tool axis")
-    distance: Length = Field(default=0.003, gt=0, le=0.01, description="how far to tug")
+    distance: Length = Field(default=0.006, gt=0, le=0.01, description="how far to tug")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
     free_fraction: float = Field(
-        default=0.5, gt=0.0, le=1.0,
+        default=0.4, gt=0.0, le=1.0,
         description="the boundary moved at least this fraction of the tug: free")
+    quantile: float = Field(
+        default=0.1, gt=0.0, le=0.5,
+        description="the quantile of the boundary points' shifts that must reach it")
     settle: Duration = Field(default=0.3, ge=0, le=5.0,
                              description="wait after the tug before Scenes count")
     settle_frames: int = Field(default=2, ge=1, le=10,
@@ -139,7 +148,7 @@ class TractionCheck(Skill[TractionCheckParams]):
         assert self._reference is not None
         if points.shape[0] < self.params.min_points:
             return self._conclude(arm, None, f"{points.shape[0]} boundary points after the tug")
-        self._shifts.append(boundary_shift(self._reference, points))
+        self._shifts.append(boundary_shift(self._reference, points, self.params.quantile))
         if len(self._shifts) < self.params.settle_frames:
             return Status.RUNNING
         return self._conclude(arm, float(np.median(self._shifts)), "")
@@ -163,8 +172,9 @@ class TractionCheck(Skill[TractionCheckParams]):
             said = f"traction not measured: {why_not}"
         else:
             verdict = "free: the edge followed" if free else "held: the edge stayed"
-            said = (f"{verdict} (boundary moved {moved * 1e3:.2f} mm for a "
-                    f"{tug * 1e3:.1f} mm tug, {100 * (fraction or 0.0):.0f} % "
-                    f"{'≥' if free else '<'} {100 * self.params.free_fraction:.0f} %)")
+            said = (f"{verdict} (the boundary's {100 * self.params.quantile:.0f}th-percentile "
+                    f"shift {moved * 1e3:.2f} mm for a {tug * 1e3:.1f} mm tug, "
+                    f"{100 * (fraction or 0.0):.0f} % {'≥' if free else '<'} "
+                    f"{100 * self.params.free_fraction:.0f} %)")
         self._verdict = (free, said)
         return self._move(arm, "return", self._start)

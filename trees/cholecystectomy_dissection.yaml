@@ -151,7 +151,7 @@ root:
                           - subtree: dissect_round
                           # Separation cannot be seen in a Scene alone: a cut-free gallbladder's edge
                           # still lies beside the liver (twin seed 28: all attachments cut, 236
-                          # boundary points). Tug 3 mm with the forceps: an edge that follows is
+                          # boundary points). Tug 6 mm with the forceps: an edge that follows is
                           # free (`separated` reads the verdict); one that stays is held.
                           - force_success:
                               child:
@@ -160,7 +160,7 @@ root:
                                   child:
                                     skill: traction_check
                                     name: tug_after_round
-                                    params: {arm: psm2, along: "-z", distance: 3 mm, speed: 3 mm/s}
+                                    params: {arm: psm2, along: "-z", distance: 6 mm, speed: 4 mm/s}
                     # The boundary vanished (the last attachments were cut, possibly in the
                     # middle of a round): look at the next Scene; if the boundary is still gone
                     # this pass ends, and `until` counts the Scenes without one. A boundary
@@ -203,7 +203,7 @@ root:
                                   child:
                                     skill: traction_check
                                     name: tug_after_failed_round
-                                    params: {arm: psm2, along: "-z", distance: 3 mm, speed: 3 mm/s}
+                                    params: {arm: psm2, along: "-z", distance: 6 mm, speed: 4 mm/s}
 
       - parallel:
           name: retract_both_arms

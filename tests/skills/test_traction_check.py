@@ -59,7 +59,7 @@ def test_an_edge_that_follows_the_tug_is_free_and_the_forceps_returns() -> None:
     rig = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(edge(0.9))))
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     detail = end_of(rig)["detail"]
-    assert detail.startswith("free: the edge followed (boundary moved 2.")
+    assert detail.startswith("free: the edge followed (the boundary's 10th-percentile shift 2.")
     assert "for a 3.0 mm tug" in detail
     # it tugged 3 mm, then went back: the tension is left as it was found
     deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
@@ -73,17 +73,38 @@ def test_an_edge_that_follows_the_tug_is_free_and_the_forceps_returns() -> None:
 def test_an_edge_that_stays_is_held() -> None:
     rig = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(edge(0.15))))
     assert rig.state is RunState.FAILED
-    assert end_of(rig)["detail"].startswith("held: the edge stayed (boundary moved 0.")
+    assert end_of(rig)["detail"].startswith("held: the edge stayed (the boundary's 10th-percentile "
+                                            "shift 0.")
     assert verdict(rig)["free"] is False
     assert abs(START_Z - camera_tip(rig, "psm2")[2]) < 3e-4  # back where it started
 
 
 def test_the_threshold_is_free_fraction_of_the_tug() -> None:
-    half = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(edge(0.4))))
-    assert half.state is RunState.FAILED  # 40 % < 50 %
-    lenient = run(holding(one_skill_tree("traction_check", {**TUG, "free_fraction": 0.3}),
-                          LiveScenes(edge(0.4))))
+    short = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(edge(0.3))))
+    assert short.state is RunState.FAILED  # 30 % < 40 %
+    lenient = run(holding(one_skill_tree("traction_check", {**TUG, "free_fraction": 0.25}),
+                          LiveScenes(edge(0.3))))
     assert lenient.state is RunState.SUCCEEDED
+
+
+def part_held(t: float, rig: Rig | None) -> Scene:
+    """The boundary's far 70 % follows the tug; the 30 % beside the forceps is held."""
+    scene = make_scene(t, shape="curved", n_points=40, latency=LATENCY)
+    pulled = 0.0 if rig is None else START_Z - float(camera_tip(rig, "psm2")[2])
+    moved = scene.boundary_points.copy()
+    moved[12:, 2] -= pulled
+    return dataclasses.replace(scene, boundary_points=moved)
+
+
+def test_an_edge_held_in_one_place_is_held_though_most_of_it_followed() -> None:
+    """Twin seed 31: with two attachments left beside the forceps the rest of the sac moved
+    almost as a free one (median 1.92 mm for 3 mm; free 2.29 mm)."""
+    rig = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(part_held)))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("held")
+    median = run(holding(one_skill_tree("traction_check", {**TUG, "quantile": 0.5}),
+                         LiveScenes(part_held)))
+    assert median.state is RunState.SUCCEEDED  # what the median would have called it
 
 
 def test_a_boundary_gone_after_the_tug_is_no_verdict() -> None:
@@ -131,6 +152,9 @@ def test_boundary_shift_is_the_median_nearest_distance() -> None:
     assert abs(boundary_shift(line, line + [0.0, 0.002, 0.0]) - 0.002) < 1e-12
     # sliding along itself is no shift: the test sees the edge move off its line, not along it
     assert boundary_shift(line, line[5:] - [0.004, 0.0, 0.0]) < 1e-12
+    half = np.vstack([line[:15], line[15:] + [0.0, 0.003, 0.0]])
+    assert boundary_shift(line, half, 0.1) == 0.0  # the held part
+    assert abs(boundary_shift(line, half, 0.9) - 0.003) < 1e-12
 
 
 def separated_tree() -> str:
