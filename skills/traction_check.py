@@ -8,7 +8,10 @@ connective tissue holds it, a free one comes along. This skill does that test wi
 that already holds the gallbladder:
 
 1. the boundary of the first new Scene after the start (at least ``min_points``) is the
-   reference;
+   reference; only Scenes that measured their whole boundary count, here and after the tug:
+   none of it carried from earlier frames (``SceneQuality.carried_boundary_points``) and at
+   most ``max_occluded`` of the contour hidden by instruments. A carried point stays where it
+   was seen, and in the twin a tug measured on them read 0.01 mm while the sac moved 1-4 mm;
 2. the forceps moves ``distance`` along its tool axis ``along`` (the pull direction, ``-z``,
    tangential to the surface and away from the boundary), in kinematics alone (a relative
    motion: the bias cancels);
@@ -18,12 +21,14 @@ that already holds the gallbladder:
    must have followed, not most of it;
 4. it goes back to where it started, so the test leaves the tension as it found it, and ends:
    SUCCESS when the median of those shifts is at least ``free_fraction`` of ``distance`` (the
-   edge followed: free), FAILURE otherwise (held), or when the boundary was not measured after
-   the tug.
+   edge followed: free), FAILURE otherwise (held), or when no whole boundary was measured
+   within ``measure_within`` of the tug.
 
 Twin (docs/skills.md), the 10th percentile of the shift for a 6 mm tug, as a fraction of it:
 seed 28 — free 72 %, one attachment left beside the forceps 9 %, two 7 %; seed 31 — free
-55 %, one or two left 27 %, four 18 %, none cut 3 %. The default threshold is 40 %. The median
+55 %, one or two left 27 %, four 18 %, none cut 3 %. The default threshold is 50 %: at 40 % a
+task run on seed 31 was called free with 7 of 11 attachments holding (41 %; in truth the held
+vertices moved 1.3-5.2 mm, the strands have slack, the free ones 0.4-4.9 mm). The median
 does not tell them apart: with two attachments left beside the forceps the rest of the sac
 moves almost as a free one would (seed 31, 3 mm tug: median 1.92 mm left, 2.29 mm free), and
 a 3 mm tug called two runs free with 27 % and 73 % cut. A shorter tug does not either: the
@@ -49,6 +54,7 @@ from scipy.spatial import cKDTree
 from executive.geometry import Pose
 from executive.skill import ArmHandle, Skill
 from executive.tree.units import Angle, Duration, Length, Speed
+from perception.scene import Scene
 from skills.frames import ToolAxis, tool_axis
 from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, SceneCounter, finite_points, scene_problem
@@ -74,7 +80,7 @@ class TractionCheckParams(BaseModel):
     distance: Length = Field(default=0.006, gt=0, le=0.01, description="how far to tug")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
     free_fraction: float = Field(
-        default=0.4, gt=0.0, le=1.0,
+        default=0.5, gt=0.0, le=1.0,
         description="the boundary moved at least this fraction of the tug: free")
     quantile: float = Field(
         default=0.1, gt=0.0, le=0.5,
@@ -84,6 +90,12 @@ class TractionCheckParams(BaseModel):
     settle_frames: int = Field(default=2, ge=1, le=10,
                                description="new Scenes measured after the tug")
     min_points: int = Field(default=5, ge=3, description="fewest boundary points to compare")
+    max_occluded: float = Field(
+        default=0.05, ge=0.0, le=1.0,
+        description="Scenes with more of the contour hidden by instruments do not count")
+    measure_within: Duration = Field(
+        default=2.0, gt=0, le=10.0,
+        description="no whole boundary measured this long after the tug: no verdict")
     tolerance: Length = Field(default=0.0003, gt=0, description="a goal counts as reached")
     closed_below: Angle = Field(default=math.radians(5.0),
                                 description="jaw at or below this with no effort: grasp lost")
@@ -113,6 +125,7 @@ class TractionCheck(Skill[TractionCheckParams]):
         self._reference: np.ndarray | None = None
         self._shifts: list[float] = []
         self._verdict: tuple[bool, str] | None = None
+        self._why_not = "no new Scene"
 
     def on_tick(self) -> Status:
         arm = self.arm(self.params.arm)
@@ -137,21 +150,37 @@ class TractionCheck(Skill[TractionCheckParams]):
         problem = scene_problem(scene, now, self.params.max_scene_age)
         if problem is not None or scene is None:
             return self.fail(f"cannot check traction: {problem}")
+        if self._phase == "measure" and now - self._reached_at > self.params.measure_within:
+            within = self.params.measure_within
+            return self._conclude(arm, None, f"no whole boundary measured within {within:.1f} s "
+                                  f"of the tug ({self._why_not})")
         if not self._scenes.is_new(scene, not_before=self._reached_at):
             return Status.RUNNING
         points = finite_points(scene.boundary_points)
+        partial = self._partial(scene, points.shape[0])
+        if partial is not None:
+            self._why_not = partial
+            return Status.RUNNING  # look: the tree's timeout bounds the wait; measure: above
         if self._phase == "look":
-            if points.shape[0] < self.params.min_points:
-                return Status.RUNNING  # the tree's timeout bounds the wait
             self._reference = points
             return self._move(arm, "tug", self._tugged)
         assert self._reference is not None
-        if points.shape[0] < self.params.min_points:
-            return self._conclude(arm, None, f"{points.shape[0]} boundary points after the tug")
         self._shifts.append(boundary_shift(self._reference, points, self.params.quantile))
         if len(self._shifts) < self.params.settle_frames:
             return Status.RUNNING
         return self._conclude(arm, float(np.median(self._shifts)), "")
+
+    def _partial(self, scene: Scene, points: int) -> str | None:
+        """Why ``scene`` does not measure the whole boundary, or None when it does."""
+        quality = scene.quality
+        if points < self.params.min_points:
+            return f"{points} boundary points"
+        if quality.carried_boundary_points > 0:
+            return f"{quality.carried_boundary_points} boundary points carried, not measured"
+        if quality.occluded_contour_fraction > self.params.max_occluded:
+            return (f"{100 * quality.occluded_contour_fraction:.0f} % of the contour hidden "
+                    f"by instruments")
+        return None
 
     def _move(self, arm: ArmHandle, phase: str, goal: Pose) -> Status:
         self._phase = phase

@@ -153,14 +153,25 @@ root:
                           # still lies beside the liver (twin seed 28: all attachments cut, 236
                           # boundary points). Tug 6 mm with the forceps: an edge that follows is
                           # free (`separated` reads the verdict); one that stays is held.
+                          # The hook is lifted off first: only Scenes that see the whole
+                          # boundary count.
                           - force_success:
                               child:
-                                timeout:
-                                  duration: 10 s
-                                  child:
-                                    skill: traction_check
-                                    name: tug_after_round
-                                    params: {arm: psm2, along: "-z", distance: 6 mm, speed: 4 mm/s}
+                                sequence:
+                                  name: look_for_separation
+                                  children:
+                                    - timeout:
+                                        duration: 10 s
+                                        child:
+                                          skill: retract
+                                          name: lift_hook_to_look
+                                          params: {arm: psm1, distance: 5 mm, along: "-z", speed: 5 mm/s}
+                                    - timeout:
+                                        duration: 15 s
+                                        child:
+                                          skill: traction_check
+                                          name: tug_after_round
+                                          params: {arm: psm2, along: "-z", distance: 6 mm, speed: 4 mm/s}
                     # The boundary vanished (the last attachments were cut, possibly in the
                     # middle of a round): look at the next Scene; if the boundary is still gone
                     # this pass ends, and `until` counts the Scenes without one. A boundary
@@ -199,7 +210,7 @@ root:
                           - force_success:
                               child:
                                 timeout:
-                                  duration: 10 s
+                                  duration: 15 s
                                   child:
                                     skill: traction_check
                                     name: tug_after_failed_round

@@ -8,6 +8,7 @@ import json
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 
 from executive.supervisor import RunState
 from executive.testing import Rig, make_scene
@@ -117,8 +118,32 @@ def test_a_boundary_gone_after_the_tug_is_no_verdict() -> None:
 
     rig = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(vanishes)))
     assert rig.state is RunState.FAILED
-    assert end_of(rig)["detail"].startswith("traction not measured: 0 boundary points")
+    assert end_of(rig)["detail"] == ("traction not measured: no whole boundary measured within "
+                                     "2.0 s of the tug (0 boundary points)")
     assert verdict(rig)["free"] is False
+
+
+@pytest.mark.parametrize(("quality", "why"), [
+    ({"carried_boundary_points": 12}, "12 boundary points carried, not measured"),
+    ({"occluded_contour_fraction": 0.2}, "20 % of the contour hidden by instruments"),
+])
+def test_scenes_that_do_not_measure_the_whole_boundary_do_not_count(
+        quality: dict[str, object], why: str) -> None:
+    """A carried point stays where it was seen: in the twin a tug measured on them read
+    0.01 mm while the sac moved 1-4 mm (seed 31)."""
+
+    def after_the_tug(t: float, rig: Rig | None) -> Scene:
+        scene = edge(1.0)(t, rig)
+        pulled = 0.0 if rig is None else START_Z - float(camera_tip(rig, "psm2")[2])
+        if pulled > 0.002:
+            return dataclasses.replace(scene, quality=dataclasses.replace(scene.quality,
+                                                                          **quality))
+        return scene
+
+    rig = run(holding(one_skill_tree("traction_check", TUG), LiveScenes(after_the_tug)))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].endswith(f"of the tug ({why})")
+    assert abs(START_Z - camera_tip(rig, "psm2")[2]) < 3e-4  # back where it started
 
 
 def test_a_grasp_lost_during_the_tug_fails_at_once() -> None:
