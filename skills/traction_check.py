@@ -10,8 +10,9 @@ that already holds the gallbladder:
 1. the boundary of the first new Scene after the start (at least ``min_points``) is the
    reference; only Scenes that measured their whole boundary count, here and after the tug:
    none of it carried from earlier frames (``SceneQuality.carried_boundary_points``) and at
-   most ``max_occluded`` of the contour hidden by instruments. A carried point stays where it
-   was seen, and in the twin a tug measured on them read 0.01 mm while the sac moved 1-4 mm;
+   most ``max_occluded`` of the contour hidden by instruments (15 %: the forceps that holds the
+   sac hides 7 % of it in the twin, seed 28). A carried point stays where it was seen, and in
+   the twin a tug measured on them read 0.01 mm while the sac moved 1-4 mm;
 2. the forceps moves ``distance`` along its tool axis ``along`` (the pull direction, ``-z``,
    tangential to the surface and away from the boundary), in kinematics alone (a relative
    motion: the bias cancels);
@@ -33,6 +34,11 @@ does not tell them apart: with two attachments left beside the forceps the rest 
 moves almost as a free one would (seed 31, 3 mm tug: median 1.92 mm left, 2.29 mm free), and
 a 3 mm tug called two runs free with 27 % and 73 % cut. A shorter tug does not either: the
 connective strands have slack, and the held edge moves until they are taut.
+
+**Partial: not in the default tree.** In the task runs the cases overlapped (a 3 mm tug read
+44 % with every attachment cut on seed 28 and 36 % with 7 of 11 holding on seed 31; a 6 mm tug
+tore the grasp on seed 31), so ``trees/cholecystectomy_dissection.yaml`` does not tug;
+docs/skills.md ("Known limits") has the figures and why.
 
 The verdict is written to the blackboard key :data:`TRACTION_KEY` (``free``, ``moved_mm``,
 ``tug_mm``, ``fraction``, ``t``), where ``separated(traction_key: traction)`` reads it as
@@ -91,7 +97,7 @@ class TractionCheckParams(BaseModel):
                                description="new Scenes measured after the tug")
     min_points: int = Field(default=5, ge=3, description="fewest boundary points to compare")
     max_occluded: float = Field(
-        default=0.05, ge=0.0, le=1.0,
+        default=0.15, ge=0.0, le=1.0,
         description="Scenes with more of the contour hidden by instruments do not count")
     measure_within: Duration = Field(
         default=2.0, gt=0, le=10.0,

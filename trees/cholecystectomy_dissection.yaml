@@ -97,7 +97,7 @@ root:
               name: dissection_rounds
               until:
                 condition: separated
-                params: {min_points: 5, frames: 3, traction_key: traction}
+                params: {min_points: 5, frames: 3}
               max_repetitions: 15
               child:
                 selector:
@@ -149,29 +149,6 @@ root:
                                             params: {max_age: 300 ms, min_points: 5, new: true}
                                       - subtree: grasp_and_pull
                           - subtree: dissect_round
-                          # Separation cannot be seen in a Scene alone: a cut-free gallbladder's edge
-                          # still lies beside the liver (twin seed 28: all attachments cut, 236
-                          # boundary points). Tug 6 mm with the forceps: an edge that follows is
-                          # free (`separated` reads the verdict); one that stays is held.
-                          # The hook is lifted off first: only Scenes that see the whole
-                          # boundary count.
-                          - force_success:
-                              child:
-                                sequence:
-                                  name: look_for_separation
-                                  children:
-                                    - timeout:
-                                        duration: 10 s
-                                        child:
-                                          skill: retract
-                                          name: lift_hook_to_look
-                                          params: {arm: psm1, distance: 5 mm, along: "-z", speed: 5 mm/s}
-                                    - timeout:
-                                        duration: 15 s
-                                        child:
-                                          skill: traction_check
-                                          name: tug_after_round
-                                          params: {arm: psm2, along: "-z", distance: 6 mm, speed: 4 mm/s}
                     # The boundary vanished (the last attachments were cut, possibly in the
                     # middle of a round): look at the next Scene; if the boundary is still gone
                     # this pass ends, and `until` counts the Scenes without one. A boundary
@@ -207,14 +184,6 @@ root:
                                 skill: wait_for_scene
                                 name: look_again
                                 params: {max_age: 300 ms, min_points: 0, new: true}
-                          - force_success:
-                              child:
-                                timeout:
-                                  duration: 15 s
-                                  child:
-                                    skill: traction_check
-                                    name: tug_after_failed_round
-                                    params: {arm: psm2, along: "-z", distance: 6 mm, speed: 4 mm/s}
 
       - parallel:
           name: retract_both_arms
