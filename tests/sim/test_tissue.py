@@ -64,8 +64,9 @@ def test_pull_straightens_boundary(seed: int) -> None:
     assert devs[1] <= 0.85 * dev0
 
 
-@pytest.mark.xfail(strict=True, reason="partial: a 10 mm pull straightens by 50-60% (seeds "
-                   "0-7), not the 70% the issue asks for; docs/sim.md, 'Partial' explains why")
+@pytest.mark.xfail(strict=True, reason="partial: a 10 mm pull straightens the large bows of "
+                   "seeds 1 and 2 by 54-60%, not the 70% the issue asks for (the bows up to "
+                   "3 mm reach 73-86%); docs/sim.md, 'Partial' explains why")
 @pytest.mark.parametrize("seed", PULL_SEEDS)
 def test_pull_10mm_reduces_deviation_by_70_percent(seed: int) -> None:
     dev0, devs = _pull_curve(seed, [0.010])
