@@ -91,6 +91,7 @@ from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     SceneCounter,
+    finite_points,
     instrument_of,
     scene_problem,
     track_problem,
@@ -131,6 +132,10 @@ class ApproachParams(BaseModel):
         default=10, ge=1,
         description="consecutive Scenes with a jumped target before the skill fails",
     )
+    stay_on_piece: bool = Field(
+        default=False,
+        description="boundary_start: when the first point jumps, steer to the boundary point "
+                    "nearest the last accepted target, if within max_target_jump")
     jaw: Angle | None = Field(
         default=None,
         description="jaw angle held during the approach (None: the jaw is left alone)",
@@ -274,7 +279,7 @@ class Approach(Skill[ApproachParams]):
                 self._latched = np.asarray(np.median(np.stack(self._latching), axis=0))
                 target = self._latched
             else:
-                target = self._accepted(scene, seen)
+                target = self._accepted(scene, seen, avoid)
         if target is None:
             return self.fail(
                 f"target unstable: {self.params.target} jumped more than "
@@ -301,14 +306,28 @@ class Approach(Skill[ApproachParams]):
         arm.servo_to(Pose(waypoint, self._rotation), max_speed=self.params.speed)
         return Status.RUNNING
 
-    def _accepted(self, scene: Scene, target: FloatArray) -> FloatArray | None:
+    def _accepted(self, scene: Scene, target: FloatArray,
+                  avoid: FloatArray | None = None) -> FloatArray | None:
         """The target to steer to: ``target`` unless it jumped away from the last accepted one;
-        ``None`` after ``max_rejected`` consecutive new Scenes with a jumped target."""
+        ``None`` after ``max_rejected`` consecutive new Scenes with a jumped target.
+
+        With ``stay_on_piece`` (``boundary_start``), a jumped start is replaced by the boundary
+        point nearest the last accepted target when one lies within ``max_target_jump``: the
+        approaching hook hides the start it steers to, and the Scene's first point jumps to
+        another piece of the boundary and back (twin seed 43: the approach failed "target
+        unstable" eleven times)."""
         last = self._target
         if last is None or float(np.linalg.norm(target - last)) <= self.params.max_target_jump:
             self._target = target
             self._rejected = 0
             return target
+        if self.params.stay_on_piece and self.params.target == "boundary_start":
+            here = _nearest_boundary_point(scene, last, avoid, self.params.clearance)
+            jump = self.params.max_target_jump
+            if here is not None and float(np.linalg.norm(here - last)) <= jump:
+                self._target = here
+                self._rejected = 0
+                return here
         if self._scenes.is_new(scene):
             self._rejected += 1
         return None if self._rejected >= self.params.max_rejected else last
@@ -338,3 +357,16 @@ class Approach(Skill[ApproachParams]):
             return True
         state = correction.state
         return bool(not state.enabled or state.converged)
+
+
+def _nearest_boundary_point(scene: Scene, point: FloatArray, avoid: FloatArray | None,
+                            clearance: float) -> FloatArray | None:
+    """The Scene's boundary point nearest ``point``, at least ``clearance`` from ``avoid``."""
+    points = finite_points(scene.boundary_points)
+    if avoid is not None and avoid.shape[0] and points.shape[0]:
+        near = np.linalg.norm(points[:, None, :] - avoid[None, :, :], axis=2).min(axis=1)
+        points = points[near >= clearance]
+    if points.shape[0] == 0:
+        return None
+    return np.asarray(points[int(np.argmin(np.linalg.norm(points - point, axis=1)))],
+                      dtype=np.float64)

@@ -8,7 +8,8 @@ import numpy as np
 
 from executive.geometry import Pose
 from executive.supervisor import RunState
-from executive.testing import make_scene
+from executive.testing import Rig, make_scene
+from perception.scene import Scene
 from tests.skills.kit import (
     LATENCY,
     LiveScenes,
@@ -71,6 +72,29 @@ def test_approach_boundary_start() -> None:
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     first = make_scene(0.0, shape="curved").boundary_points[0]
     assert np.linalg.norm(camera_tip(rig, "psm1") - first) < 6e-4
+
+
+def _start_hidden_by_the_hook(t: float, rig: Rig | None) -> Scene:
+    """Once the hook is within 5 mm of the boundary's start, it hides its first point and
+    the Scene's order puts another piece, 20 mm away, first (twin seed 43)."""
+    scene = make_scene(t, shape="curved", latency=LATENCY)
+    points = scene.boundary_points
+    if rig is None or np.linalg.norm(camera_tip(rig, "psm1") - points[0]) > 0.005:
+        return scene
+    far = np.column_stack([np.linspace(-0.04, -0.03, 11), np.full(11, 0.02), np.full(11, 0.1)])
+    return dataclasses.replace(scene, boundary_points=np.vstack([far, points[1:]]))
+
+
+def test_approach_boundary_start_stays_on_its_piece_when_the_start_jumps() -> None:
+    params = {"arm": "psm1", "target": "boundary_start", "along": "+z", "speed": "5 mm/s"}
+    plain = run(rig_with(one_skill_tree("approach", params), LiveScenes(_start_hidden_by_the_hook)))
+    assert plain.state is RunState.FAILED
+    assert end_of(plain)["detail"].startswith("target unstable: boundary_start jumped")
+    rig = run(rig_with(one_skill_tree("approach", {**params, "stay_on_piece": True}),
+                       LiveScenes(_start_hidden_by_the_hook)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    points = make_scene(0.0, shape="curved").boundary_points
+    assert np.linalg.norm(camera_tip(rig, "psm1") - points[1]) < 6e-4  # the nearest left of it
 
 
 def test_approach_fails_without_a_target() -> None:
