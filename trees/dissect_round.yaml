@@ -84,6 +84,10 @@ root:
                   # follow_boundary's first target below)
                   clear_of: psm2
                   clearance: 8 mm
+                  # The hook hides the start it steers to, and the first point jumps to
+                  # another piece and back (twin seed 43: "target unstable" eleven times):
+                  # stay on the piece it was steering to.
+                  stay_on_piece: true
 
           - guard:
               name: energy_interlocks
