@@ -84,10 +84,10 @@ root:
                   # follow_boundary's first target below)
                   clear_of: psm2
                   clearance: 8 mm
-                  # The hook hides the start it steers to, and the first point jumps to
-                  # another piece and back (twin seed 43: "target unstable" eleven times):
-                  # stay on the piece it was steering to.
-                  stay_on_piece: true
+                  # Not stay_on_piece (approach.py): it ended seed 43's "target unstable"
+                  # failures, but with nothing to tell a free edge from an attached one the
+                  # rounds then re-followed the free edge with energy, on the liver (seed
+                  # 43: separation 0.91 -> 1.00, collateral 8 -> 124 mm^2; docs/skills.md).
 
           - guard:
               name: energy_interlocks
