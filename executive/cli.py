@@ -256,7 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="confirm every checkpoint automatically (unattended runs, CI)")
     p.add_argument("--backend", help="override the config's backend type (e.g. sim, fake)")
     p.add_argument("--max-duration", type=float, metavar="S")
-    p.add_argument("--perception", help="perception backend of the twin (oracle, builtin)")
+    p.add_argument("--perception",
+                   help="perception backends of the twin: oracle (ground-truth masks and "
+                        "keypoints, the default) or builtin (the learned segmentation and "
+                        "keypoint networks)")
     p.add_argument("--bias-mm", type=float, metavar="MM",
                    help="kinematic bias of the twin's arms (the paper's ablation)")
     p.add_argument("--no-visual-correction", action="store_true",

@@ -123,6 +123,17 @@ class SegmentationDataset:
     def head(self, n: int) -> SegmentationDataset:
         return SegmentationDataset(self.images[:n], self.labels[:n], self.seeds[:n])
 
+    def concatenate(self, other: SegmentationDataset) -> SegmentationDataset:
+        if other.images.shape[1:] != self.images.shape[1:] or (
+            other.labels.shape[1:] != self.labels.shape[1:]
+        ):
+            raise ValueError(f"frame sizes differ: {self.images.shape[1:]} / "
+                             f"{self.labels.shape[1:]} and {other.images.shape[1:]} / "
+                             f"{other.labels.shape[1:]}")
+        return SegmentationDataset(np.concatenate([self.images, other.images]),
+                                   np.concatenate([self.labels, other.labels]),
+                                   np.concatenate([self.seeds, other.seeds]))
+
 
 def render_dataset(
     renderer: SampleRenderer,

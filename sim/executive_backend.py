@@ -5,8 +5,13 @@
 * ``config``: path of the twin's settings (default ``config/sim.yaml``);
 * ``bias_mm``: overrides the PSMs' kinematic bias (the paper's ablation, ``--bias-mm``);
 * ``perception``: ``oracle`` (default: ground-truth masks and keypoints through the oracle
-  backends), ``builtin`` (the project's learned segmentation; keypoints stay oracle until a
-  learned keypoint backend exists) or ``none`` (no Scene source: guards that need a Scene fail);
+  backends), ``builtin`` (the project's learned networks for both: segmentation
+  :class:`perception.segmentation.BuiltinSegmentation` and keypoints
+  :class:`perception.keypoints_builtin.BuiltinKeypoints`; no ground truth reaches perception)
+  or ``none`` (no Scene source: guards that need a Scene fail). A ``perception_config`` whose
+  segmentation or keypoint backend is of the chosen type keeps its options; one of another
+  type is replaced by the chosen type (with ``oracle`` the file's keypoint backend is kept, as
+  before);
 * ``cloud``: ``depth`` (default: the twin's rendered depth, exact and cheap) or ``stereo``
   (SGBM on the rendered pair, as on the robot);
 * ``perception_period``: time between Scenes, default ``0.1 s`` (``"100 ms"`` accepted);
@@ -93,6 +98,9 @@ def perception_config(options: SimBackendOptions, seed: int) -> PerceptionConfig
     if segmentation.get("type") != options.perception:
         segmentation = {"type": options.perception, "options": {}}
     keypoints = dict(data.get("keypoints") or {"type": "oracle"})
+    if options.perception == "builtin" and keypoints.get("type") != "builtin":
+        # builtin means no ground truth in perception: the learned keypoints too
+        keypoints = {"type": "builtin", "options": {}}
     for backend in (segmentation, keypoints):
         if backend.get("type") == "oracle":
             backend["options"] = {"seed": seed, **dict(backend.get("options") or {})}

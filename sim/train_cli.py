@@ -15,7 +15,10 @@ Augmentation happens in the twin itself, through its public API only:
   from the arm's RCM, random roll, random jaw opening), so they occlude tissue as in surgery.
 
 Seeds: training uses seeds ≥ 1000, validation 900–999; the tests use 0–99. Rendering, caching,
-training and saving are the steps :mod:`sim.train_common` runs for both networks.
+training and saving are the steps :mod:`sim.train_common` runs for both networks; with
+``--task-runs`` they add frames of the task tree run in the twin (:mod:`sim.task_frames`): the
+poses above never show the tools as the task's skills hold them, and the shipped weights are
+trained on the mix (docs/perception.md).
 
 The lead wires the command: ``train = "sim.train_cli:register_cli"`` in pyproject's
 ``surgex.commands`` entry-point group.
@@ -35,6 +38,7 @@ import numpy.typing as npt
 from sim.train_common import (
     TRAIN_SEED_START,
     VALIDATION_SEEDS,
+    TaskData,
     TwinTraining,
     add_training_command,
     train_on_twin,
@@ -43,6 +47,7 @@ from sim.train_common import (
 if TYPE_CHECKING:
     from sim.backend import SimBackend
     from sim.config import SimConfig
+    from sim.task_frames import TaskFrame
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -183,8 +188,10 @@ def train_segmentation(
     max_minutes: float | None = None,
     max_steps: int | None = None,
     log: Callable[[str], None] = print,
+    task: TaskData | None = None,
 ) -> dict[str, Any]:
-    """Render, train and save; returns the metadata written beside the weights."""
+    """Render (and add ``task`` frames), train and save; returns the metadata written beside
+    the weights."""
     from perception.train_seg import (
         SegmentationDataset,
         TrainConfig,
@@ -195,6 +202,9 @@ def train_segmentation(
 
     def renderer(seed: int) -> list[tuple[UInt8Array, UInt8Array]]:
         return render_twin_scene(seed, frames_per_scene)
+
+    def task_frame(frame: TaskFrame) -> tuple[UInt8Array, UInt8Array]:
+        return frame.rgb, frame.labels
 
     spec = TwinTraining(
         command="seg",
@@ -209,9 +219,12 @@ def train_segmentation(
         train=train,
         save=save_weights,
         progress_every=50,
+        render_from=lambda source, seeds, count: render_dataset(source, seeds, count),
+        task_frame=task_frame,
+        concatenate=SegmentationDataset.concatenate,
     )
     return train_on_twin(spec, frames, epochs, out, validation_frames, frames_per_scene, cache,
-                         max_minutes, max_steps, log)
+                         max_minutes, max_steps, log, task)
 
 
 def register_cli(subparsers: Any) -> argparse.ArgumentParser:

@@ -24,6 +24,11 @@ keypoints are seen in few frames (CentralScrew, the tip anchor, in ≈ 8 %):
 With both, CentralScrew is seen in 26 % of the training frames; StartHook and CentralHook in
 0.0 and 0.2 % (the hook hides them), so the network practically never reports them.
 
+Neither placement is a pose the task's skills give (the FBF descending along the surface
+frame's −x onto the grasp point, jaws closed then open 60°, then pulling; the PCH orthogonal
+to the surface with a 35° lean, following the boundary), so with ``--task-runs`` frames of the
+task tree run in the twin are added (:mod:`sim.task_frames`; docs/perception-keypoints.md).
+
 Seeds: training ≥ 1000, validation 900–999, tests 0–99. Rendering, caching, training and
 saving are the steps :mod:`sim.train_common` runs for both networks; ``surgex train``
 (:func:`sim.train_cli.register_cli`) adds this subcommand with :func:`register_kpt`.
@@ -40,11 +45,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from sim.train_common import TwinTraining, add_training_command, train_on_twin
+from sim.train_common import TaskData, TwinTraining, add_training_command, train_on_twin
 
 if TYPE_CHECKING:
     from sim.backend import SimBackend
     from sim.config import SimConfig
+    from sim.task_frames import TaskFrame
 
 __all__ = [
     "DEFAULT_KPT_WEIGHTS",
@@ -185,8 +191,10 @@ def train_keypoints(
     max_minutes: float | None = None,
     max_steps: int | None = None,
     log: Callable[[str], None] = print,
+    task: TaskData | None = None,
 ) -> dict[str, Any]:
-    """Render, train and save; returns the metadata written beside the weights."""
+    """Render (and add ``task`` frames), train and save; returns the metadata written beside
+    the weights."""
     from perception.train_kpt import (
         KeypointDataset,
         KeypointTrainConfig,
@@ -197,6 +205,9 @@ def train_keypoints(
 
     def renderer(seed: int) -> list[tuple[UInt8Array, dict[str, FloatArray]]]:
         return render_keypoint_scene(seed, frames_per_scene)
+
+    def task_frame(frame: TaskFrame) -> tuple[UInt8Array, dict[str, FloatArray]]:
+        return frame.rgb, dict(frame.keypoints)
 
     spec = TwinTraining(
         command="kpt",
@@ -212,9 +223,12 @@ def train_keypoints(
         save=save_weights,
         progress_every=100,
         provenance={"facing_probability": FACING_PROBABILITY},
+        render_from=lambda source, seeds, count: render_dataset(source, seeds, count),
+        task_frame=task_frame,
+        concatenate=KeypointDataset.concatenate,
     )
     return train_on_twin(spec, frames, epochs, out, validation_frames, frames_per_scene, cache,
-                         max_minutes, max_steps, log)
+                         max_minutes, max_steps, log, task)
 
 
 def register_kpt(train_subparsers: Any) -> argparse.ArgumentParser:

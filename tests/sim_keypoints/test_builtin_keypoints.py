@@ -84,9 +84,10 @@ SCORED = ("fbf.Edge", "fbf.Center", "fbf.TipLeft", "fbf.TipRight", "pch.LeftScre
           "pch.LeftScrewTop", "pch.CentralScrew", "pch.RightScrewTop", "pch.RightScrewBottom")
 
 _BOTTOM_SCREWS = pytest.mark.xfail(strict=True, reason=(
-    "measured median 3.52 px (LeftScrewBottom, 6 of 8 seen detected) and 3.69 px "
-    "(RightScrewBottom, 6 of 7) on seeds 0-7; validation 3.91 / 4.12 px; the bottom screws "
-    "are seen in 26-28 % of the training frames, the top screws in 55-57 %"))
+    "measured median 3.76 px (LeftScrewBottom, 6 of 8 seen detected) and 3.71 px "
+    "(RightScrewBottom, 5 of 7) on seeds 0-7 with the renders + task-frames weights "
+    "(2026-12-17; renders only: 3.52 / 3.69 px); validation 3.74 / 4.98 px; the bottom screws "
+    "are seen in 26-28 % of the rendered training frames, the top screws in 55-57 %"))
 
 
 @pytest.mark.parametrize("key", [
@@ -114,9 +115,10 @@ def test_seen_keypoints_are_detected(pixel_figures: dict[str, dict[str, float]])
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured 28 of 272 unseen keypoints reported (0.103; validation 0.126) at the shipped "
-    "threshold 0.3 (keypoints the twin's depth test hides); threshold 0.45 gives 0.026 but "
-    "recall 0.80 and loses the FBF and PCH anchors on seed 1"))
+    "measured 27 of 270 unseen keypoints reported (0.100; validation 0.118) at the shipped "
+    "threshold 0.3 with the renders + task-frames weights (2026-12-17; renders only: 28 of "
+    "272, 0.103), keypoints the twin's depth test hides; for the renders-only weights "
+    "threshold 0.45 gave 0.026 but recall 0.80 and lost the FBF and PCH anchors on seed 1"))
 def test_unseen_keypoints_are_not_invented(pixel_figures: dict[str, dict[str, float]]) -> None:
     unseen = sum(row["unseen"] for row in pixel_figures.values())
     false = sum(row["false"] for row in pixel_figures.values())
