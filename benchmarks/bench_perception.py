@@ -1,15 +1,18 @@
 """Full perception frame rate at 640×512 on 2 cores: SGBM cloud and rendered-depth cloud.
 
-One frame = cloud (SGBM on the rectified pair, or the twin's rendered depth) + oracle
-segmentation + boundary + oracle keypoints + lifting + Kalman tracks, i.e.
+One frame = cloud (SGBM on the rectified pair, or the twin's rendered depth) + segmentation +
+boundary + keypoints + lifting + Kalman tracks (oracle masks and keypoints, or with
+``--perception builtin`` the shipped U-Net and heatmap network on the CPU), i.e.
 ``PerceptionPipeline.process`` as the service calls it. Frames are rendered by the twin
 beforehand (rendering is the camera's cost, not perception's) with both tools in view, then
 processed in order, the two cloud sources interleaved frame by frame so both see the same
 machine state. OpenCV gets 2 threads (the machine's share). Run:
 
     .venv/bin/python benchmarks/bench_perception.py [--frames 10] [--repeats 5] [--seed 2]
+                                                    [--perception oracle|builtin]
 
-Goal: ≥ 10 Hz for the SGBM pipeline (the learned segmentation is measured by its author).
+Goal: ≥ 10 Hz for the SGBM pipeline. With ``builtin`` each pipeline processes one frame before
+the timing starts (the first call loads the weights).
 The ratio printed is SGBM-pipeline time over depth-pipeline time (the baseline of this run).
 """
 
@@ -68,14 +71,17 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--perception", choices=("oracle", "builtin"), default="oracle")
     args = parser.parse_args()
     cv2.setNumThreads(args.threads)
     frames, calibration = render(args.seed, args.frames)
     pipelines = {}
     for cloud in ("stereo", "depth"):
-        config = perception_config(SimBackendOptions.model_validate({"cloud": cloud}), args.seed)
+        options = SimBackendOptions.model_validate({"cloud": cloud, "perception": args.perception})
+        config = perception_config(options, args.seed)
         assert config is not None
         pipelines[cloud] = PerceptionPipeline.from_config(config, calibration)  # type: ignore[arg-type]
+        pipelines[cloud].process(frames[0], _Clock())  # loads the weights, outside the timing
     timings: dict[str, dict[str, list[float]]] = {c: {s: [] for s in STAGES} for c in pipelines}
     errors: dict[str, set[str]] = {c: set() for c in pipelines}
     clock = _Clock()
@@ -90,7 +96,8 @@ def main() -> int:
                 assert pipeline.last_report is not None
                 for stage in STAGES:
                     timings[cloud][stage].append(pipeline.last_report.timings[stage])
-    print(f"perception at {calibration.image_size[0]}×{calibration.image_size[1]}, "  # type: ignore[attr-defined]
+    print(f"{args.perception} perception at "
+          f"{calibration.image_size[0]}×{calibration.image_size[1]}, "  # type: ignore[attr-defined]
           f"{args.threads} OpenCV threads, seed {args.seed}, "
           f"{args.frames} frames × {args.repeats}; median ms per stage")
     print(f"{'cloud':8s}" + "".join(f"{s:>13s}" for s in STAGES) + f"{'rate':>10s}")
