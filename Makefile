@@ -6,14 +6,25 @@ BIN    := $(VENV)/bin
 # resolving a multi-GB CUDA build for the permissive `torch>=2.3` requirement in pyproject.toml.
 TORCH  ?= torch==2.13.0
 RUN_OUT ?= runs/latest
-# Until the digital twin's dissection tree lands, the main job is the demo tree on fake devices.
-RUN_TREE ?= trees/demo.yaml
-RUN_ARGS ?= --config config/demo.yaml --autonomy supervised --auto-confirm
+# The main job: the cholecystectomy dissection in the digital twin, with the builtin perception
+# (the project's own networks, no ground truth), supervised with the checkpoint auto-confirmed.
+# `surgex run` exits 0 only when the dissection succeeds; `make run` reports how it ended and
+# where its audit log and metrics are, and fails only when the run could not be made at all
+# (exit status 2 and up, or no summary written: bad arguments, a crash). The twin does not yet
+# finish a dissection (docs/status.md), so today the report says "failed" or "faulted".
+RUN_TREE ?= trees/cholecystectomy_dissection.yaml
+RUN_SEED ?= 30
+RUN_PERCEPTION ?= builtin
+RUN_ARGS ?= --config config/run.yaml --seed $(RUN_SEED) --perception $(RUN_PERCEPTION) \
+            --autonomy supervised --auto-confirm
 
 .PHONY: run test lint typecheck unit system-deps venv install install-dev clean
 
 run: install
-	$(BIN)/surgex run $(RUN_TREE) --out $(RUN_OUT) --overwrite $(RUN_ARGS)
+	@status=0; $(BIN)/surgex run $(RUN_TREE) --out $(RUN_OUT) --overwrite $(RUN_ARGS) || status=$$?; \
+	echo "make run: surgex exited $$status (0: the dissection succeeded; 1: it ended failed, faulted or aborted)"; \
+	echo "make run: audit log $(RUN_OUT)/events.jsonl, metrics $(RUN_OUT)/metrics.json, summary $(RUN_OUT)/summary.json"; \
+	test $$status -le 1 && test -f $(RUN_OUT)/summary.json
 
 test: install-dev
 	$(BIN)/ruff check .
