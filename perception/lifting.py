@@ -14,17 +14,25 @@ than ``min_own_fraction`` own pixels (or fewer than ``min_valid``) is NaN — th
 on the instrument's visible surface, so the cloud cannot measure it and the tracker coasts.
 
 Given a ``prior`` (the keypoint's confirmed track, predicted to the frame), a window whose
-robust median lies more than ``prior_layer`` in depth from the prior is read as two layers of
-the same tool, and the layer at the prior's depth is measured, when it has ``min_valid``
-points. The window median keeps the majority layer, and a keypoint at a depth step of its own
-tool loses to the part in front of it: in the twin, with the hook leaned far over, most of
-PCH RightScrewTop's window was the shaft's rim, 12–17 mm nearer the camera than the screw
-under the keypoint's pixel; lifted there, the only confirmed keypoint moved the believed tip
-as far and the vision/kinematics monitor stopped the run (seed 24). This is nearest-neighbour
-association of the measurement with the track, among the depths the window actually holds:
-a layer that is not there is never made up, and without a prior (no confirmed track) the
-window median decides as before. Cutting the window to the depth of the keypoint's own pixel
-instead fails where that pixel is the outlier.
+robust median lies more than ``prior_layer`` in depth from the prior is read as two layers,
+and the layer at the prior's depth is measured; with fewer than ``min_valid`` points there,
+the keypoint is unmeasured (NaN: the track coasts) rather than measured on the majority. The
+window median keeps the majority layer, and a keypoint at a depth step loses to what lies in
+front of or behind it:
+
+* twin seed 24: with the hook leaned far over, most of PCH RightScrewTop's window was the
+  shaft's rim, 12–17 mm nearer the camera than the screw under the keypoint's pixel; lifted
+  there, the only confirmed keypoint moved the believed tip as far and the vision/kinematics
+  monitor stopped the run;
+* twin seed 30, builtin masks: the same screw's window mixed with the tissue behind the
+  learned mask's edge, read 8 mm deep, and the monitor stopped the run.
+
+This is nearest-neighbour association of the measurement with the track, among the depths the
+window actually holds: a layer that is not there is never made up, and without a prior (no
+confirmed track) the window median decides as before. A track that is itself wrong loses its
+measurements, coasts and is lost after ``max_missed`` frames; the next one starts from what
+the window shows. Cutting the window to the depth of the keypoint's own pixel instead fails
+where that pixel is the outlier.
 """
 
 from __future__ import annotations
@@ -117,8 +125,9 @@ def _at_prior_layer(
     if not np.isfinite(lifted).all() or abs(lifted[2] - prior[2]) <= params.prior_layer:
         return lifted
     layer = points[np.abs(points[:, 2] - prior[2]) <= params.prior_layer]
-    at_prior = _robust_median(layer, params)
-    return at_prior if np.isfinite(at_prior).all() else lifted
+    # No layer at the prior: the window's majority contradicts a confirmed track and nothing in
+    # it agrees, so the keypoint is unmeasured (the track coasts), not measured on the majority.
+    return _robust_median(layer, params)
 
 
 def lift_point(

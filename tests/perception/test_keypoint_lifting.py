@@ -131,10 +131,14 @@ def test_a_confirmed_tracks_prior_measures_the_layer_it_is_on() -> None:
     np.testing.assert_allclose(lifted, (_plane()[v + 1, u] + _plane()[v + 2, u]) / 2, atol=1e-9)
 
 
-def test_a_prior_at_no_layer_of_the_window_changes_nothing() -> None:
+def test_a_window_that_contradicts_the_prior_with_no_layer_at_it_is_unmeasured() -> None:
+    """Twin seed 30, builtin masks: the hook's RightScrewTop window mixed the screw with the
+    tissue behind it (the learned mask's edge), the median lay 8 mm deep, and the monitor
+    stopped the run. No layer at the confirmed track's depth: unmeasured, the track coasts."""
     cloud, u, v = _two_layers()
     far = _plane()[v, u] * 1.2  # 20 mm behind the screw: nothing there
-    np.testing.assert_array_equal(lift_point((u, v), cloud, prior=far), lift_point((u, v), cloud))
+    assert np.isnan(lift_point((u, v), cloud, prior=far)).all()
+    assert np.isfinite(lift_point((u, v), cloud)).all()  # without a prior: the majority
 
 
 def test_a_prior_at_the_window_medians_layer_changes_nothing() -> None:
