@@ -665,8 +665,6 @@ class PerceptionPipeline:
             else:
                 tracker = self.trackers.get(name)
                 priors = tracker.predicted(stamp) if tracker is not None else None
-                if priors is not None and priors.shape[0] != rectified.shape[0]:
-                    priors = None
                 points[name] = lift_points(rectified, cloud, self.lifting_params,
                                            mask=own_masks.get(name), priors=priors)
         return pixels, points

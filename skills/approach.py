@@ -84,14 +84,13 @@ from executive.geometry import Pose
 from executive.skill import Skill
 from executive.tree.units import Angle, Duration, Length, Speed
 from perception.scene import Scene, TrackState
-from skills.boundary_targets import first_target
+from skills.boundary_targets import first_target, nearest_point
 from skills.conditions import tool_points
 from skills.frames import ToolAxis, tool_axis
 from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     SceneCounter,
-    finite_points,
     instrument_of,
     scene_problem,
     track_problem,
@@ -322,7 +321,8 @@ class Approach(Skill[ApproachParams]):
             self._rejected = 0
             return target
         if self.params.stay_on_piece and self.params.target == "boundary_start":
-            here = _nearest_boundary_point(scene, last, avoid, self.params.clearance)
+            here = nearest_point(scene.boundary_points, last, avoid=avoid,
+                                 clearance=self.params.clearance)
             jump = self.params.max_target_jump
             if here is not None and float(np.linalg.norm(here - last)) <= jump:
                 self._target = here
@@ -358,15 +358,3 @@ class Approach(Skill[ApproachParams]):
         state = correction.state
         return bool(not state.enabled or state.converged)
 
-
-def _nearest_boundary_point(scene: Scene, point: FloatArray, avoid: FloatArray | None,
-                            clearance: float) -> FloatArray | None:
-    """The Scene's boundary point nearest ``point``, at least ``clearance`` from ``avoid``."""
-    points = finite_points(scene.boundary_points)
-    if avoid is not None and avoid.shape[0] and points.shape[0]:
-        near = np.linalg.norm(points[:, None, :] - avoid[None, :, :], axis=2).min(axis=1)
-        points = points[near >= clearance]
-    if points.shape[0] == 0:
-        return None
-    return np.asarray(points[int(np.argmin(np.linalg.norm(points - point, axis=1)))],
-                      dtype=np.float64)

@@ -73,6 +73,33 @@ MIN_START_RUN = 0.003
 FRAGMENT_GAP = 0.003
 
 
+def clear_of(points: npt.ArrayLike, avoid: npt.ArrayLike | None,
+             clearance: float) -> FloatArray:
+    """The (finite) ``points`` at least ``clearance`` from every point of ``avoid`` (another
+    tool's points); all of them without ``avoid`` or with a zero clearance."""
+    kept = _points(points)
+    if avoid is None or clearance <= 0 or kept.shape[0] == 0:
+        return kept
+    others = np.asarray(avoid, dtype=np.float64).reshape(-1, 3)
+    if others.shape[0] == 0:
+        return kept
+    near = np.linalg.norm(kept[:, None, :] - others[None, :, :], axis=2).min(axis=1)
+    return np.asarray(kept[near >= clearance], dtype=np.float64)
+
+
+def nearest_point(boundary: npt.ArrayLike, point: npt.ArrayLike, *,
+                  within: float = math.inf, avoid: npt.ArrayLike | None = None,
+                  clearance: float = 0.0) -> FloatArray | None:
+    """The boundary point nearest ``point`` (clear of ``avoid`` by ``clearance``), or ``None``
+    when there is none or the nearest lies further than ``within``."""
+    points = clear_of(boundary, avoid, clearance)
+    if points.shape[0] == 0:
+        return None
+    distance = np.linalg.norm(points - np.asarray(point, dtype=np.float64), axis=1)
+    k = int(np.argmin(distance))
+    return np.asarray(points[k], dtype=np.float64) if distance[k] <= within else None
+
+
 def first_target(boundary: npt.ArrayLike, *, min_run: float = MIN_START_RUN,
                  gap: float = FRAGMENT_GAP, avoid: npt.ArrayLike | None = None,
                  clearance: float = 0.0) -> FloatArray | None:
@@ -85,12 +112,7 @@ def first_target(boundary: npt.ArrayLike, *, min_run: float = MIN_START_RUN,
     interlock's 5 mm forceps clearance (DESIGN §8.7) at once, and the next round starts there
     again (twin seed 12: every round after the ninth). ``None`` when nothing is left.
     """
-    points = _points(boundary)
-    if avoid is not None and clearance > 0 and points.shape[0]:
-        others = np.asarray(avoid, dtype=np.float64).reshape(-1, 3)
-        if others.shape[0]:
-            near = np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2).min(axis=1)
-            points = points[near >= clearance]
+    points = clear_of(_points(boundary), avoid, clearance)
     if points.shape[0] == 0:
         return None
     steps = np.linalg.norm(np.diff(points, axis=0), axis=1)

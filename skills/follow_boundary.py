@@ -58,6 +58,7 @@ from executive.tree.units import Angle, Duration, Length, Speed
 from skills.boundary_targets import (
     boundary_direction,
     first_target,
+    nearest_point,
     select_next_target,
     target_problem,
 )
@@ -151,7 +152,8 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
                                     p.max_scene_age)
             self._target = first_target(boundary, avoid=avoid, clearance=p.clearance)
             if self._target is not None and p.start_at_tip is not None:
-                here = _nearest_within(boundary, tip, p.start_at_tip, avoid, p.clearance)
+                here = nearest_point(boundary, tip, within=p.start_at_tip, avoid=avoid,
+                                     clearance=p.clearance)
                 if here is not None:
                     self._target = here
             if self._target is None:
@@ -197,20 +199,6 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
             if step is not None and float(np.linalg.norm(step)) > 1e-9:
                 return np.asarray(step, dtype=np.float64)
         return boundary_direction(boundary, tip, radius=self.params.lookahead)
-
-
-def _nearest_within(boundary: FloatArray, tip: FloatArray, radius: float,
-                    avoid: FloatArray | None, clearance: float) -> FloatArray | None:
-    """The boundary point nearest ``tip`` if within ``radius`` (and ``clearance`` of ``avoid``)."""
-    points = boundary
-    if avoid is not None and avoid.shape[0]:
-        near = np.linalg.norm(points[:, None, :] - avoid[None, :, :], axis=2).min(axis=1)
-        points = points[near >= clearance]
-    if points.shape[0] == 0:
-        return None
-    distance = np.linalg.norm(points - tip, axis=1)
-    k = int(np.argmin(distance))
-    return np.asarray(points[k], dtype=np.float64) if distance[k] <= radius else None
 
 
 def _mm(point: npt.ArrayLike) -> str:

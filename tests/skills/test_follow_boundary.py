@@ -188,10 +188,11 @@ def test_with_start_at_tip_the_round_starts_where_the_hook_stands() -> None:
 
 
 def test_start_at_tip_does_not_start_a_round_beside_the_forceps() -> None:
-    from skills.follow_boundary import _nearest_within
+    from skills.boundary_targets import nearest_point
 
     points = boundary_here(0.0, None).boundary_points
     tip = points[0] + np.array([0.0, 0.0005, 0.0])
-    assert _nearest_within(points, tip, 0.002, None, 0.008) is not None
+    assert nearest_point(points, tip, within=0.002, clearance=0.008) is not None
     forceps = points[:1]
-    assert _nearest_within(points, tip, 0.002, forceps, 0.008) is None  # all near ones too close
+    assert nearest_point(points, tip, within=0.002, avoid=forceps,
+                         clearance=0.008) is None  # all near ones too close
