@@ -297,6 +297,11 @@ class Scene:
         instruments: vision estimates keyed by :class:`Instrument` value.
         quality: point counts and confidences.
         errors: why something is missing; empty when every result was measured.
+        projection: 3×4 projection of the camera whose frame every 3D field is in (the
+            rectified left camera), so a point can be looked up in the masks; ``None`` when
+            the source did not say (scripted Scenes).
+        instrument_mask: pixels the instruments cover (any tool), on the masks' grid; ``None``
+            when the segmentation gave none.
     """
 
     stamp: float
@@ -313,11 +318,17 @@ class Scene:
     instruments: Mapping[str, InstrumentEstimate] = field(default_factory=dict)
     quality: SceneQuality = field(default_factory=SceneQuality)
     errors: tuple[str, ...] = ()
+    projection: FloatArray | None = None
+    instrument_mask: BoolArray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(
             self, "masks", MappingProxyType({k: _frozen(v, bool) for k, v in self.masks.items()})
         )
+        object.__setattr__(self, "projection", _frozen(self.projection, np.float64))
+        object.__setattr__(self, "instrument_mask", _frozen(self.instrument_mask, bool))
+        if self.projection is not None and self.projection.shape != (3, 4):
+            raise ValueError(f"projection must be 3×4, got {self.projection.shape}")
         object.__setattr__(self, "cloud", _frozen(self.cloud, np.float64))
         object.__setattr__(self, "skeleton_points", _frozen(self.skeleton_points, np.float64))
         object.__setattr__(self, "boundary_points", _frozen(self.boundary_points, np.float64))
@@ -341,6 +352,19 @@ class Scene:
     def age(self, now: float) -> float:
         """Seconds since the source frame was captured."""
         return now - self.stamp
+
+    def project(self, points: npt.ArrayLike) -> FloatArray | None:
+        """Pixel coordinates (u, v) of camera-frame ``points`` (N, 3), NaN for a point behind
+        the camera; ``None`` when the Scene has no :attr:`projection`."""
+        if self.projection is None:
+            return None
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        homogeneous = np.hstack([p, np.ones((p.shape[0], 1))]) @ self.projection.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = homogeneous[:, :2] / homogeneous[:, 2:3]
+        uv[~(homogeneous[:, 2] > 0)] = np.nan
+        out: FloatArray = uv
+        return out
 
     def tip(self, instrument: Instrument | str) -> FloatArray | None:
         """The tracked tip of ``instrument`` or ``None`` when it is not tracked."""

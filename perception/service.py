@@ -549,6 +549,8 @@ class PerceptionPipeline:
             instruments=instruments,
             quality=quality,
             errors=tuple(errors),
+            projection=self.rectifier.maps.P_left,
+            instrument_mask=occluders,
         )
 
     def _stage(self, name: str, errors: list[str], function: Callable[..., Any],

@@ -104,7 +104,12 @@ def perception_config(options: SimBackendOptions, seed: int) -> PerceptionConfig
     for backend in (segmentation, keypoints):
         if backend.get("type") == "oracle":
             backend["options"] = {"seed": seed, **dict(backend.get("options") or {})}
-    boundary = {"side": "right", **dict(data.get("boundary") or {})}
+    # The twin's last attachments: between cut neighbours, the edge lies beside liver for
+    # only 0.5-1 mm, the rest beside their bed, and the 3 mm default run dropped the last one
+    # from the boundary (seed 28: the Scene ended 28 mm short of it, and no round reached it).
+    # The shorter run admits free edge wrapping a tip as well; the task tree's dissection map
+    # (skills/dissection_map.py) keeps rounds off free edge that moved or was cut over.
+    boundary = {"side": "right", "min_attached_run": 0.0005, **dict(data.get("boundary") or {})}
     stereo = {"min_texture_std": 0.0, **dict(data.get("stereo") or {})}
     data.update(
         segmentation=segmentation,

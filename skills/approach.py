@@ -86,11 +86,13 @@ from executive.tree.units import Angle, Duration, Length, Speed
 from perception.scene import Scene, TrackState
 from skills.boundary_targets import first_target, nearest_point
 from skills.conditions import tool_points
+from skills.dissection_map import DissectedParams, dissection_of, remaining
 from skills.frames import ToolAxis, tool_axis
 from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     SceneCounter,
+    finite_points,
     instrument_of,
     scene_problem,
     track_problem,
@@ -135,6 +137,10 @@ class ApproachParams(BaseModel):
         default=False,
         description="boundary_start: when the first point jumps, steer to the boundary point "
                     "nearest the last accepted target, if within max_target_jump")
+    dissected: DissectedParams | None = Field(
+        default=None,
+        description="boundary_start: the first point that may still be attached, by the "
+                    "dissection map (skills.dissection_map); None: the Scene's first point")
     jaw: Angle | None = Field(
         default=None,
         description="jaw angle held during the approach (None: the jaw is left alone)",
@@ -164,15 +170,17 @@ class ApproachParams(BaseModel):
 
 
 def scene_target(scene: Scene, target: str, avoid: FloatArray | None = None,
-                 clearance: float = 0.0) -> FloatArray | None:
+                 clearance: float = 0.0, boundary: FloatArray | None = None) -> FloatArray | None:
     """The named target in ``scene`` (camera frame), or ``None`` when it has none; a
-    ``boundary_start`` at least ``clearance`` from the ``avoid`` points."""
+    ``boundary_start`` at least ``clearance`` from the ``avoid`` points, on ``boundary`` when
+    given (what of the Scene's boundary may still be attached) instead of the Scene's."""
     if target == "grasp_point":
         point = scene.grasp_point
         if point is None or not np.all(np.isfinite(point)):
             return None
         return np.asarray(point, dtype=np.float64)
-    return first_target(scene.boundary_points, avoid=avoid, clearance=clearance)
+    points = scene.boundary_points if boundary is None else boundary
+    return first_target(points, avoid=avoid, clearance=clearance)
 
 
 def _measured(scene: Scene, instrument: str, correction: Any = None) -> bool:
@@ -265,9 +273,16 @@ class Approach(Skill[ApproachParams]):
                 other = self.arm(self.params.clear_of)
                 avoid = tool_points(self.runtime, self.params.clear_of, instrument_of(other),
                                     self.params.max_scene_age)
-            seen = scene_target(scene, self.params.target, avoid, self.params.clearance)
+            seen = scene_target(scene, self.params.target, avoid, self.params.clearance,
+                                self._boundary(scene))
             if seen is None:
                 why = "; ".join(scene.errors) or "not in the Scene"
+                if self.params.target == "boundary_start" and self.params.dissected is not None:
+                    left = self._boundary(scene).shape[0]
+                    clear = (f" and {self.params.clearance * 1e3:.0f} mm clear of "
+                             f"{self.params.clear_of}" if self.params.clear_of else "")
+                    why = (f"{left} of {finite_points(scene.boundary_points).shape[0]} boundary "
+                           f"points may still be attached, none of them a start{clear}; {why}")
                 return self.fail(f"no target: {self.params.target} ({why})")
             if self.params.target_mode == "latch":
                 if self._latch_scenes.is_new(scene):
@@ -321,7 +336,7 @@ class Approach(Skill[ApproachParams]):
             self._rejected = 0
             return target
         if self.params.stay_on_piece and self.params.target == "boundary_start":
-            here = nearest_point(scene.boundary_points, last, avoid=avoid,
+            here = nearest_point(self._boundary(scene), last, avoid=avoid,
                                  clearance=self.params.clearance)
             jump = self.params.max_target_jump
             if here is not None and float(np.linalg.norm(here - last)) <= jump:
@@ -331,6 +346,14 @@ class Approach(Skill[ApproachParams]):
         if self._scenes.is_new(scene):
             self._rejected += 1
         return None if self._rejected >= self.params.max_rejected else last
+
+    def _boundary(self, scene: Scene) -> FloatArray:
+        """The boundary points a ``boundary_start`` may lie on: all, or with ``dissected``
+        those that may still be attached."""
+        if self.params.dissected is None or self.params.target != "boundary_start":
+            return np.asarray(scene.boundary_points, dtype=np.float64)
+        return remaining(scene.boundary_points, dissection_of(self.runtime),
+                         self.params.dissected)
 
     def _blind_problem(self, arm: Any, tip: FloatArray, goal: FloatArray) -> str | None:
         """Why the tool may not go on without its track (``""``: no blind travel allowed), or

@@ -73,6 +73,22 @@ MIN_START_RUN = 0.003
 FRAGMENT_GAP = 0.003
 
 
+def min_distances(points: npt.ArrayLike, others: npt.ArrayLike) -> FloatArray:
+    """For each of ``points`` (N, 3), the distance to the nearest of ``others`` (M, 3); +inf
+    for all of them when ``others`` is empty. Blocks of ``points`` bound the memory used."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(others, dtype=np.float64).reshape(-1, 3)
+    out = np.full(p.shape[0], np.inf)
+    if q.shape[0] == 0:
+        return out
+    step = max(1, 200_000 // q.shape[0])
+    for start in range(0, p.shape[0], step):
+        block = p[start:start + step]
+        out[start:start + step] = np.sqrt(
+            ((block[:, None, :] - q[None, :, :]) ** 2).sum(axis=2).min(axis=1))
+    return out
+
+
 def clear_of(points: npt.ArrayLike, avoid: npt.ArrayLike | None,
              clearance: float) -> FloatArray:
     """The (finite) ``points`` at least ``clearance`` from every point of ``avoid`` (another
@@ -83,8 +99,7 @@ def clear_of(points: npt.ArrayLike, avoid: npt.ArrayLike | None,
     others = np.asarray(avoid, dtype=np.float64).reshape(-1, 3)
     if others.shape[0] == 0:
         return kept
-    near = np.linalg.norm(kept[:, None, :] - others[None, :, :], axis=2).min(axis=1)
-    return np.asarray(kept[near >= clearance], dtype=np.float64)
+    return np.asarray(kept[min_distances(kept, others) >= clearance], dtype=np.float64)
 
 
 def nearest_point(boundary: npt.ArrayLike, point: npt.ArrayLike, *,

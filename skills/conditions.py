@@ -5,11 +5,16 @@ guards on every tick, returning the values it decided on so a trip in the audit 
 
 * ``boundary_linear(max_deviation)`` — the boundary is nearly straight; a re-tensioning
   decision (``selector: [boundary_linear, pull_until_linear]``).
-* ``separated(min_points, frames, traction_key)`` — the gallbladder is off the liver: the Scene
-  has had fewer than ``min_points`` boundary points for ``frames`` consecutive Scenes, none of
-  them with more than ``max_occluded`` of the gallbladder's contour hidden by instruments; or,
+* ``separated(min_points, frames, traction_key, dissected)`` — the gallbladder is off the
+  liver: the Scene has had fewer than ``min_points`` boundary points for ``frames`` consecutive
+  Scenes, none of them with more than ``max_occluded`` of the gallbladder's contour hidden by
+  instruments; with ``dissected``, by the dissection map instead (:mod:`skills.dissection_map`):
+  fewer than ``min_points`` boundary points that may still be attached, and every point of the
+  attached map that energy has not been over bare (no gallbladder, no instrument there); or,
   with ``traction_key``, the last traction check (:mod:`skills.traction_check`) found the edge
   free.
+* ``attached_boundary(min_points, dissected)`` — the fresh Scene shows at least ``min_points``
+  boundary points that may still be attached: something left to cut.
 * ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
   boundary polyline (of the last ``recent`` seconds of Scenes: cutting removes the boundary
   under the hook).
@@ -38,6 +43,14 @@ from executive.runtime import Runtime
 from executive.tree.units import Angle, Duration, Length
 from perception.scene import Scene, TrackState
 from skills.boundary_targets import distance_to_boundary
+from skills.dissection_map import (
+    AttachedEvidence,
+    BareWatch,
+    DissectedParams,
+    dissection_of,
+    look_up,
+    remaining_mask,
+)
 from skills.jaw import grasp_lost, jaw_age_problem, read_driver_jaw
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, finite_points, scene_problem
 
@@ -105,6 +118,9 @@ class SeparatedParams(_Params):
     traction_key: str | None = Field(
         default=None,
         description="blackboard key of a traction check's verdict; a free one is separation")
+    dissected: DissectedParams | None = Field(
+        default=None,
+        description="decide by the dissection map where the tree has one (skills.dissection_map)")
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
 
@@ -126,6 +142,7 @@ class Separated(Condition[SeparatedParams]):
         super().__init__(params)
         self._count = 0
         self._last_stamp: float | None = None
+        self._watch = BareWatch()
 
     def check(self, runtime: Runtime) -> ConditionResult:
         tug = self._traction(runtime)
@@ -136,16 +153,41 @@ class Separated(Condition[SeparatedParams]):
             return ConditionResult(False, str(problem), {"frames": self._count})
         points = int(finite_points(scene.boundary_points).shape[0])
         hidden = float(scene.quality.occluded_contour_fraction)
-        # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated" with
-        # four attachments left, beside the forceps and the hook, the rest of the edge beside bed.
-        gone = points < self.params.min_points and hidden <= self.params.max_occluded
+        evidence: AttachedEvidence | None = None
+        if self.params.dissected is not None:
+            dissection = dissection_of(runtime)
+            view = (None if dissection is None
+                    else look_up(scene, dissection, self.params.dissected))
+            if dissection is not None and view is not None:
+                evidence = self._watch.update(dissection, view)
+        if evidence is not None:
+            # The free edge still lies beside the liver (twin seed 28: 120-270 boundary points
+            # for 100 s after the last cut), so the map decides: nothing that may be attached
+            # shows as boundary, and where the boundary was attached and not cut over the liver
+            # was seen bare since the last energy (an attachment perception does not report as
+            # boundary still shows as gallbladder there; one an instrument hides is unknown).
+            gone = evidence.remaining < self.params.min_points and evidence.bare
+        else:
+            # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated"
+            # with four attachments left, beside the forceps and the hook, the rest beside bed.
+            gone = points < self.params.min_points and hidden <= self.params.max_occluded
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
             self._count = self._count + 1 if gone else 0
-        values = {"boundary_points": points, "frames": self._count,
-                  "occluded_contour_fraction": round(hidden, 3)}
+        values: dict[str, Any] = {"boundary_points": points, "frames": self._count,
+                                  "occluded_contour_fraction": round(hidden, 3)}
+        if evidence is not None:
+            values.update(attached_points=evidence.remaining, uncut_mapped=evidence.uncut,
+                          uncut_unseen=evidence.unseen, uncut_covered=evidence.covered)
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
+        if evidence is not None:
+            return ConditionResult(
+                False, f"{evidence.remaining} boundary points may still be attached; of "
+                f"{evidence.uncut} mapped attached points not cut over, {evidence.unseen} not "
+                f"seen clear of instruments since the last energy and {evidence.covered} under "
+                f"gallbladder when last seen; separated in {self._count} of "
+                f"{self.params.frames} consecutive Scenes", values)
         hidden_note = (f"; {100 * hidden:.0f} % of the contour hidden by instruments"
                        if hidden > self.params.max_occluded else "")
         if tug is not None:
@@ -166,6 +208,35 @@ class Separated(Condition[SeparatedParams]):
             return None  # no traction check in this tree (yet): the Scenes decide alone
         value = runtime.blackboard.read(key)
         return dict(value) if isinstance(value, dict) else None
+
+
+# -------------------------------------------------------------------------- attached_boundary
+
+
+class AttachedBoundaryParams(_Params):
+    min_points: int = Field(default=5, ge=1)
+    dissected: DissectedParams = Field(default_factory=DissectedParams)
+    max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class AttachedBoundary(Condition[AttachedBoundaryParams]):
+    """The fresh Scene shows at least ``min_points`` boundary points that may still be
+    attached, by the dissection map; without a map, every boundary point counts."""
+
+    Params = AttachedBoundaryParams
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        scene, problem = _fresh(runtime, self.params.max_age)
+        if problem is not None or scene is None:
+            return ConditionResult(False, str(problem))
+        points = finite_points(scene.boundary_points)
+        left = int(remaining_mask(points, dissection_of(runtime), self.params.dissected).sum())
+        values = {"boundary_points": int(points.shape[0]), "attached_points": left}
+        if left < self.params.min_points:
+            return ConditionResult(
+                False, f"{left} of {points.shape[0]} boundary points may still be attached "
+                f"(< {self.params.min_points}); the rest cut over or moved off", values)
+        return ConditionResult(True, values=values)
 
 
 # -------------------------------------------------------------------------- tip_near_boundary

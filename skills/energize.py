@@ -21,17 +21,28 @@ refusal (an interlock opening, the pedal, a round cap) fails the skill: the tree
 next. ``max_on`` caps this activation's own pulse below the controller's cap.
 
 The skill's failure reason and its ``pulses`` / ``on_time`` attributes say what it delivered.
+
+With ``trace: <arm>`` the skill records that arm's tool point (visually corrected) on every
+tick energy was granted, and adds the points to the dissection map on the blackboard
+(:mod:`skills.dissection_map`) at the end of each pulse and of the activation, on every exit
+path: it is the record of where energy went, which tells the next round what is cut already.
+Only the skill that holds the grant knows when energy flowed, so the trace is kept here and
+not by the motion beside it.
 """
 
 from __future__ import annotations
 
+from typing import ClassVar
+
+import numpy as np
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field
 
 from executive.devices.interfaces import EnergyMode
 from executive.energy import CLOCK_EPSILON, Verdict
-from executive.skill import Skill
+from executive.skill import EndReason, Skill
 from executive.tree.units import Duration
+from skills.dissection_map import DISSECTION_KEY, DissectionMap
 
 _RETRYABLE = frozenset({Verdict.CONTINUOUS_CAP, Verdict.OFF_GAP})
 
@@ -42,6 +53,10 @@ class EnergizeParams(BaseModel):
     mode: EnergyMode = EnergyMode.CUT
     max_on: Duration = Field(default=1.0, gt=0, le=5.0,
                              description="longest pulse of this activation")
+    trace: str | None = Field(
+        default=None,
+        description="arm whose tool point is recorded where energy is granted, into the "
+                    "dissection map")
 
 
 class Energize(Skill[EnergizeParams]):
@@ -50,8 +65,14 @@ class Energize(Skill[EnergizeParams]):
     Params = EnergizeParams
     requests_energy = True
     irreversible = True  # delivered energy cannot be taken back
+    reads: ClassVar[tuple[str, ...]] = (DISSECTION_KEY,)
+    writes: ClassVar[tuple[str, ...]] = (DISSECTION_KEY,)
+
+    def arms_used(self) -> tuple[str, ...]:
+        return () if self.params.trace is None else (self.params.trace,)
 
     def on_start(self) -> None:
+        self._traced: list[np.ndarray] = []
         self._pulse_started: float | None = None
         self._resume_at = 0.0
         self._ever_granted = False
@@ -72,6 +93,7 @@ class Energize(Skill[EnergizeParams]):
         ):
             self.runtime.energy.withdraw(self.node_id, "max_on reached")
             self._pulse_started = None
+            self._flush_trace()
             self._resume_at = now + self.runtime.energy.limits.min_off_gap
         if now < self._resume_at:
             return Status.RUNNING
@@ -79,11 +101,14 @@ class Energize(Skill[EnergizeParams]):
         if grant.granted:
             self._ever_granted = True
             self._last_grant = now
+            if self.params.trace is not None:
+                self._traced.append(self.arm(self.params.trace).true_pose().position)
             if self._pulse_started is None:
                 self._pulse_started = now
                 self.pulses += 1
             return Status.RUNNING
         self._pulse_started = None
+        self._flush_trace()
         if grant.verdict is Verdict.OFF_GAP or (
             self._ever_granted and grant.verdict in _RETRYABLE
         ):
@@ -91,3 +116,15 @@ class Energize(Skill[EnergizeParams]):
             return Status.RUNNING
         return self.fail(f"energy refused ({grant.verdict.value}) after {self.pulses} pulses, "
                          f"{self.on_time:.2f} s on: {grant.detail}")
+
+    def on_end(self, reason: EndReason) -> None:
+        self._flush_trace()
+
+    def _flush_trace(self) -> None:
+        """Add the points traced since the last flush to the map on the blackboard."""
+        if not self._traced:
+            return
+        current = self.blackboard.read(DISSECTION_KEY)
+        base = current if isinstance(current, DissectionMap) else DissectionMap()
+        self.blackboard.write(DISSECTION_KEY, base.with_cut(np.stack(self._traced)))
+        self._traced = []

@@ -39,6 +39,13 @@ motion ... The dissection round ends when no boundary point sufficiently distant
 FAILURE also on a missing or stale Scene, a boundary of fewer than two points ("boundary
 lost"), and a lost tip track. Energy is not this skill's business: it runs in a ``parallel``
 with ``energize`` under the energy guard.
+
+With ``dissected``, targets are chosen only among the boundary points that may still be
+attached (:mod:`skills.dissection_map`): a stretch the hook has already cut over, or free edge
+that moved off where the boundary was attached, is no target. Without it the rounds re-follow
+cut stretches with energy (twin seed 46: one attachment left, 4.8 mm past the stretch every
+round started on and re-cut, 15 passes). The direction check still measures against the whole
+boundary the Scene shows.
 """
 
 from __future__ import annotations
@@ -57,12 +64,14 @@ from executive.skill import Skill
 from executive.tree.units import Angle, Duration, Length, Speed
 from skills.boundary_targets import (
     boundary_direction,
+    clear_of,
     first_target,
     nearest_point,
     select_next_target,
     target_problem,
 )
 from skills.conditions import tool_points
+from skills.dissection_map import DissectedParams, dissection_of, remaining
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     finite_points,
@@ -103,6 +112,11 @@ class FollowBoundaryParams(BaseModel):
         description="the first target at least `clearance` from this arm's tool, as approach's "
                     "boundary_start with the same parameters")
     clearance: Length = Field(default=0.008, gt=0, le=0.03)
+    clearance_ahead: Length | None = Field(
+        default=None, gt=0, le=0.03,
+        description="after the first target, targets at least this far from the clear_of "
+                    "arm's tool too: the round ends before the 5 mm forceps interlock trips "
+                    "(None: only the first target keeps clear)")
     start_at_tip: Length | None = Field(
         default=None, gt=0, le=0.003,
         description="a boundary point this near the tip is the first target (None: the "
@@ -110,6 +124,10 @@ class FollowBoundaryParams(BaseModel):
     end_dwell: Duration = Field(
         default=0.0, ge=0, le=2.0,
         description="stay at the last target this long before the round ends")
+    dissected: DissectedParams | None = Field(
+        default=None,
+        description="targets only where the boundary may still be attached, by the dissection "
+                    "map (skills.dissection_map); None: every boundary point")
 
 
 class FollowBoundary(Skill[FollowBoundaryParams]):
@@ -145,14 +163,23 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
                              f"{self.targets_reached} targets")
         arm = self.arm(self.params.arm)
         tip = arm.true_pose().position
+        # Targets come from what may still be attached; the safety checks below measure the
+        # direction against the whole boundary the Scene shows.
+        targets = boundary
+        if p.dissected is not None:
+            targets = remaining(boundary, dissection_of(self.runtime), p.dissected)
+            if self._target is None and targets.shape[0] < 2:
+                return self.fail(f"nothing left to cut: of {boundary.shape[0]} boundary points "
+                                 f"{targets.shape[0]} may still be attached (the rest cut over "
+                                 "or moved off where the boundary was attached)")
+        avoid = None
+        if p.clear_of is not None:
+            avoid = tool_points(self.runtime, p.clear_of, instrument_of(self.arm(p.clear_of)),
+                                p.max_scene_age)
         if self._target is None:
-            avoid = None
-            if p.clear_of is not None:
-                avoid = tool_points(self.runtime, p.clear_of, instrument_of(self.arm(p.clear_of)),
-                                    p.max_scene_age)
-            self._target = first_target(boundary, avoid=avoid, clearance=p.clearance)
+            self._target = first_target(targets, avoid=avoid, clearance=p.clearance)
             if self._target is not None and p.start_at_tip is not None:
-                here = nearest_point(boundary, tip, within=p.start_at_tip, avoid=avoid,
+                here = nearest_point(targets, tip, within=p.start_at_tip, avoid=avoid,
                                      clearance=p.clearance)
                 if here is not None:
                     self._target = here
@@ -162,9 +189,14 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         if float(np.linalg.norm(self._target - tip)) <= p.reach_tolerance:
             if self._ended_at is None:  # counted once, not on every tick of the end dwell
                 self.targets_reached += 1
-            motion = self._motion_direction(boundary, tip)
+            motion = self._motion_direction(targets, tip)
+            ahead = targets
+            if avoid is not None and p.clearance_ahead is not None:
+                # Twin seeds 28 and 46: the first round ran on toward the forceps and the
+                # interlock cut it at 4.96 mm, a failed round; this one ends where it may.
+                ahead = clear_of(targets, avoid, p.clearance_ahead)
             choice = None if motion is None else select_next_target(
-                boundary, tip, motion, lookahead=p.lookahead, min_distance=p.min_distance,
+                ahead, tip, motion, lookahead=p.lookahead, min_distance=p.min_distance,
                 cone=p.cone,
             )
             if choice is None and p.end_dwell > 0:

@@ -77,6 +77,17 @@ root:
                       # camera's line of sight: seen down its shaft the PCH hides every keypoint
                       # but the hook's tip (skills/align.py, "lean").
                       params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg, lean: 35 deg}
+                # Where the gallbladder is attached, once it is tensioned and before the first
+                # energy: the dissection map (skills/dissection_map.py) tells the rounds what
+                # is left to cut and `separated` when nothing is. Not before the pull: the
+                # pull moves the boundary, points mapped there are never cut over, and the
+                # instruments' shafts then lay over them (seed 28: 125 points).
+                - timeout:
+                    duration: 5 s
+                    child:
+                      skill: map_boundary
+                      name: map_tensioned_boundary
+                      params: {frames: 5, max_age: 300 ms}
                 - skill: confirm
                   name: checkpoint_before_energy
                   params: {message: "Gallbladder grasped and tensioned, hook aligned. Start dissecting with energy?"}
@@ -95,10 +106,15 @@ root:
           child:
             repeat:
               name: dissection_rounds
+              # By the dissection map: the free edge still lies beside the liver after the
+              # last cut (seed 28: 120-270 boundary points for 100 s), so "no boundary" never
+              # came; the map asks whether anything that may be attached is left.
               until:
                 condition: separated
-                params: {min_points: 5, frames: 3}
-              max_repetitions: 15
+                params: {min_points: 5, frames: 3, dissected: {}}
+              # Passes that find nothing left to cut end at once; the count bounds the looks
+              # as well as the rounds (seed 46 was seen separated at pass 15 of 15).
+              max_repetitions: 25
               child:
                 selector:
                   name: round_or_observe
@@ -107,9 +123,10 @@ root:
                     - sequence:
                         name: round_while_attached
                         children:
-                          - condition: scene_fresh
-                            name: boundary_visible
-                            params: {max_age: 300 ms, min_boundary_points: 5}
+                          # something left to cut: boundary that may still be attached
+                          - condition: attached_boundary
+                            name: attached_boundary_left
+                            params: {min_points: 5, max_age: 300 ms}
                           # A grasp that slipped or tore during a round leaves the forceps
                           # closed on nothing, and every re-tension after it fails at once
                           # (twin seed 12): clear the hook, open and lift the empty jaws, and
@@ -148,11 +165,19 @@ root:
                                             name: view_for_regrasp
                                             params: {max_age: 300 ms, min_points: 5, new: true}
                                       - subtree: grasp_and_pull
+                                      # the new grasp and pull may show stretches the old
+                                      # grasp hid: add them to the map
+                                      - timeout:
+                                          duration: 5 s
+                                          child:
+                                            skill: map_boundary
+                                            name: map_after_regrasp
+                                            params: {frames: 5, max_age: 300 ms}
                           - subtree: dissect_round
-                    # The boundary vanished (the last attachments were cut, possibly in the
-                    # middle of a round): look at the next Scene; if the boundary is still gone
-                    # this pass ends, and `until` counts the Scenes without one. A boundary
-                    # that is still there means the round failed for real: so does the tree.
+                    # Nothing left to cut (the last attachments were cut, possibly in the middle
+                    # of a round): look at the next Scene; if the map still finds nothing
+                    # attached this pass ends, and `until` counts such Scenes. Boundary that
+                    # may still be attached means the round failed for real.
                     - sequence:
                         name: observe_separation
                         children:
@@ -164,7 +189,7 @@ root:
                                 params: {max_age: 300 ms, min_points: 0, new: true}
                           - condition: separated
                             name: boundary_gone
-                            params: {min_points: 5, frames: 1}
+                            params: {min_points: 5, frames: 1, dissected: {}}
                     # The round failed with boundary left (an energy interlock tripped: the
                     # hook strayed more than 2 mm from a boundary that moved as it was cut; the
                     # start could not be reached): energy is already off; back the hook off and

@@ -84,10 +84,16 @@ root:
                   # follow_boundary's first target below)
                   clear_of: psm2
                   clearance: 8 mm
-                  # Not stay_on_piece (approach.py): it ended seed 43's "target unstable"
-                  # failures, but with nothing to tell a free edge from an attached one the
-                  # rounds then re-followed the free edge with energy, on the liver (seed
-                  # 43: separation 0.91 -> 1.00, collateral 8 -> 124 mm^2; docs/skills.md).
+                  # The first point that may still be attached (skills/dissection_map.py):
+                  # not a stretch already cut over, not free edge that moved off where the
+                  # boundary was attached (twin seed 46: the rounds re-cut one stretch, and
+                  # the last attachment, 4.8 mm past it, was never reached).
+                  dissected: {}
+                  # The hook hides the start it steers to and the first point jumps to another
+                  # piece and back (seed 43: "target unstable" eleven times). Off until the map
+                  # above: without it, staying on the piece re-followed free edge with energy,
+                  # on the liver (seed 43: collateral 8 -> 124 mm^2; docs/skills.md).
+                  stay_on_piece: true
 
           - guard:
               name: energy_interlocks
@@ -118,11 +124,18 @@ root:
                             speed: $cut_speed
                             clear_of: psm2
                             clearance: 8 mm
+                            # and end the round 6 mm from the forceps, before the 5 mm interlock
+                            # cuts it (seeds 28, 46: first rounds failed at 4.96 mm)
+                            clearance_ahead: 6 mm
                             # Start where approach brought the hook: standing on the start hides
                             # it, and the first point can jump to another piece (twin seed 24:
                             # 33 mm away, 17 rounds failed at their first move).
                             start_at_tip: 2 mm
                             # the last attachment needs the cut's 0.2 s dwell
                             end_dwell: 0.4 s
+                            # targets only where the boundary may still be attached
+                            dissected: {}
                     - skill: energize
-                      params: {mode: cut, max_on: 1 s}
+                      # trace: where energy went, into the dissection map, for the next round
+                      # and for `separated`
+                      params: {mode: cut, max_on: 1 s, trace: psm1}

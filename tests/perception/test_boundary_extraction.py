@@ -7,6 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from perception_synthetic import (
+    FOCAL,
     HEIGHT,
     WIDTH,
     SyntheticScene,
@@ -150,6 +151,24 @@ def test_the_edge_beside_liver_bed_at_an_end_of_the_interface_is_not_boundary() 
     assert mean_error(result.boundary_points, scene.attached_interface) <= 0.001
     dissected = scene.interface[~np.isin(scene.interface, scene.attached_interface).all(axis=1)]
     assert coverage(dissected, result.boundary_points, tolerance=0.003) <= 0.2
+
+
+def test_a_short_minimum_run_keeps_the_last_attachment_beside_liver_bed() -> None:
+    """Twin seed 28, one attachment left at the neck: bed on both sides of it, and the edge
+    beside liver there 0.5-1 mm long. The default 3 mm run drops it as the free edge around a
+    tip; the twin's perception settings use 0.5 mm (sim/executive_backend.py)."""
+    scene = make_scene(angle_deg=90.0)  # the interface runs along v, the liver on +u
+    rows = np.arange(scene.liver.shape[0])[:, None]
+    end_row = scene.centre_px[1] + 0.8 * 120.0  # near the interface's lower end
+    attachment = np.abs(rows - end_row) <= 0.5 * FOCAL * 0.001 / 0.1  # 1 mm of rim at 100 mm
+    bed = scene.liver & ~attachment
+    short = extract_boundary(scene.gallbladder, scene.liver & attachment, bed, scene.cloud,
+                             BoundaryParams(min_attached_run=0.0005))
+    assert short.ok, short.error
+    assert np.all(np.abs(short.boundary_pixels[:, 1] - end_row) <= 8)  # just that stretch
+    default = extract_boundary(scene.gallbladder, scene.liver & attachment, bed, scene.cloud)
+    assert not default.ok
+    assert "no attachment left" in str(default.error)
 
 
 def test_with_bed_ends_kept_liver_bed_counts_as_liver() -> None:

@@ -1,0 +1,291 @@
+"""The dissection map in the skills: map_boundary writes it, energize traces into it, and
+approach, follow_boundary, separated and attached_boundary read what is left to cut."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from executive.supervisor import RunState
+from executive.testing import Rig, make_scene
+from perception.scene import Scene
+from skills.conditions import (
+    AttachedBoundary,
+    AttachedBoundaryParams,
+    Separated,
+    SeparatedParams,
+)
+from skills.dissection_map import DISSECTION_KEY, DissectionMap
+from tests.skills.kit import (
+    LATENCY,
+    LiveScenes,
+    camera_tip,
+    end_of,
+    one_skill_tree,
+    rig_with,
+    run,
+    stale,
+)
+
+FOLLOW = {"arm": "psm1", "lookahead": "1 cm", "min_distance": "1 mm", "cone": "60 deg",
+          "speed": "3 mm/s", "dissected": {}}
+#: The boundary starts where the hook starts (10, 0, 95) mm and runs 30 mm along +x.
+CENTRE = (0.025, 0.0, 0.095)
+
+
+def boundary_here(t: float, rig: Rig | None) -> Scene:
+    return make_scene(t, shape="curved", centre=CENTRE, n_points=31, latency=LATENCY)
+
+
+BOUNDARY = boundary_here(0.0, None).boundary_points  # x from 10 to 40 mm
+
+
+def with_map(rig: Rig, dissection: DissectionMap) -> Rig:
+    """The rig with a dissection map already on its blackboard (as map_boundary and energize
+    leave it in a task tree)."""
+    rig.runtime.blackboard.declare(DISSECTION_KEY)
+    rig.runtime.blackboard.write(DISSECTION_KEY, dissection, "test")
+    return rig
+
+
+def on_board(rig: Rig) -> DissectionMap:
+    value = rig.runtime.blackboard.read(DISSECTION_KEY)
+    assert isinstance(value, DissectionMap)
+    return value
+
+
+# ----------------------------------------------------------------------------- map_boundary
+
+
+def test_map_boundary_pools_new_scenes_into_the_attached_map() -> None:
+    rig = run(rig_with(one_skill_tree("map_boundary", {"frames": 3}), LiveScenes(boundary_here)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    dissection = on_board(rig)
+    assert dissection.mapped
+    assert dissection.cut.shape[0] == 0
+    # the rig's Scene is the same boundary each frame: pooling thins, it does not pile up
+    assert dissection.attached.shape[0] == BOUNDARY.shape[0]
+    assert "from 3 Scenes" in end_of(rig)["detail"]
+
+
+def test_map_boundary_extends_a_map_and_keeps_its_trace() -> None:
+    elsewhere = BOUNDARY + [0.0, 0.02, 0.0]
+    rig = with_map(rig_with(one_skill_tree("map_boundary", {"frames": 2}),
+                            LiveScenes(boundary_here)),
+                   DissectionMap(elsewhere, cut=elsewhere[:3]))
+    run(rig)
+    dissection = on_board(rig)
+    assert dissection.attached.shape[0] == 2 * BOUNDARY.shape[0]
+    assert dissection.cut.shape[0] == 3
+
+
+def test_map_boundary_waits_for_fresh_scenes_with_a_boundary() -> None:
+    rig = run(rig_with(one_skill_tree("map_boundary", {"frames": 2}, timeout="1 s"),
+                       LiveScenes(stale(1.0))))
+    assert rig.state is RunState.FAILED
+    assert rig.runtime.blackboard.read(DISSECTION_KEY) is None  # nothing written
+    assert "stale" in end_of(rig)["detail"]
+
+
+# --------------------------------------------------------------------------- energize trace
+
+
+def traced_energy(duration: str) -> str:
+    child = {"parallel": {"policy": "one", "children": [
+        {"skill": "wait", "params": {"duration": duration}},
+        {"skill": "energize", "name": "under_test",
+         "params": {"mode": "cut", "max_on": "0.5 s", "trace": "psm1"}},
+    ]}}
+    guard = {"guard": {"energy": True, "conditions": [
+        {"condition": "arm_ready", "params": {"arm": "psm1"}}], "child": child}}
+    return json.dumps({"name": "t", "version": 1, "root": guard})
+
+
+def test_energize_traces_the_hook_where_energy_was_granted() -> None:
+    rig = with_map(rig_with(traced_energy("1.5 s")), DissectionMap(BOUNDARY))
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    dissection = on_board(rig)
+    assert dissection.attached.shape[0] == BOUNDARY.shape[0]  # the attached map is kept
+    assert dissection.cut.shape[0] >= 1
+    hook = camera_tip(rig, "psm1")  # the hook held still: every traced point is where it is
+    assert np.allclose(dissection.cut, hook, atol=1e-3)
+    writes = [a for a in rig.runtime.blackboard.activity if a.key == DISSECTION_KEY]
+    pulses = len(rig.energy_unit.on_intervals())
+    assert pulses >= 2
+    assert 2 <= len(writes) <= pulses + 2  # per pulse and at the end, not per tick
+    assert all(len(repr(a.value)) < 80 for a in writes)  # the audit log shows sizes, no arrays
+
+
+def test_energize_traces_nothing_when_energy_is_refused() -> None:
+    rig = with_map(rig_with(traced_energy("1 s")), DissectionMap(BOUNDARY))
+    rig.energy_unit.pedal_pressed = True
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert on_board(rig).cut.shape[0] == 0
+
+
+# ------------------------------------------------------------------ follow_boundary, approach
+
+
+def test_follow_boundary_skips_what_was_cut_over() -> None:
+    far_half = BOUNDARY[BOUNDARY[:, 0] > 0.025]
+    rig = with_map(rig_with(one_skill_tree("follow_boundary", FOLLOW, timeout="30 s"),
+                            LiveScenes(boundary_here)),
+                   DissectionMap(BOUNDARY, cut=far_half))
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    # the round ends before the stretch already cut (its 1 mm radius) instead of at x = 40 mm
+    assert 0.0235 < camera_tip(rig, "psm1")[0] < 0.0255
+
+
+def test_follow_boundary_fails_when_nothing_is_left_to_cut() -> None:
+    rig = with_map(rig_with(one_skill_tree("follow_boundary", FOLLOW), LiveScenes(boundary_here)),
+                   DissectionMap(BOUNDARY, cut=BOUNDARY))
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("nothing left to cut: of 31 boundary points 0 may")
+
+
+def test_approach_boundary_start_goes_to_the_first_point_left() -> None:
+    params = {"arm": "psm1", "target": "boundary_start", "along": "+z", "dissected": {}}
+    points = make_scene(0.0, shape="curved").boundary_points
+    rig = with_map(rig_with(one_skill_tree("approach", params)),
+                   DissectionMap(points, cut=points[:5]))
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    cut_over = np.linalg.norm(points[:, None] - points[None, :5], axis=2).min(axis=1) <= 0.001
+    first_left = points[~cut_over][0]
+    assert np.linalg.norm(camera_tip(rig, "psm1") - first_left) < 6e-4
+
+
+# ------------------------------------------------------------- separated, attached_boundary
+
+#: The rig's camera, made up for these Scenes: 600 px focal length, 640×512.
+PROJECTION = np.array([[600.0, 0.0, 320.0, 0.0], [0.0, 600.0, 256.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+SHAPE = (512, 640)
+
+
+def gallbladder_along(points: np.ndarray) -> np.ndarray:
+    mask = np.zeros(SHAPE, dtype=bool)
+    uv = points[:, :2] / points[:, 2:3] * 600.0 + [320.0, 256.0]
+    for u, v in uv.astype(int):
+        mask[max(0, v - 30):v + 1, u] = True
+    return mask
+
+
+class Tissue:
+    """Scenes of a gallbladder whose boundary is attached, then freed (its edge moves 6 mm)."""
+
+    def __init__(self) -> None:
+        self.freed = False
+        self.tool_over: np.ndarray | None = None  # an instrument's pixels, if any
+
+    def __call__(self, t: float, rig: Rig | None) -> Scene:
+        scene = boundary_here(t, rig)
+        edge = scene.boundary_points + ([0.0, -0.006, 0.0] if self.freed else 0.0)
+        tool = np.zeros(SHAPE, dtype=bool) if self.tool_over is None else self.tool_over
+        return dataclasses.replace(scene, boundary_points=edge,
+                                   masks={"gallbladder": gallbladder_along(edge)},
+                                   projection=PROJECTION, instrument_mask=tool)
+
+
+def serving(tissue: Tissue, dissection: DissectionMap) -> Rig:
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0}),
+                            LiveScenes(tissue)), dissection)
+    rig.runtime.refresh_scene()
+    return rig
+
+
+def next_scene(rig: Rig) -> None:
+    rig.clock.advance(0.1)
+    rig.runtime.refresh_scene()
+
+
+def test_separated_by_the_map_while_the_free_edge_still_lies_beside_the_liver() -> None:
+    """Twin seed 28: every attachment cut, 120-270 boundary points for 100 s after."""
+    tissue = Tissue()
+    rig = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:16]))
+    by_map = Separated(SeparatedParams(min_points=5, frames=2, dissected={}))  # type: ignore[arg-type]
+    by_scene = Separated(SeparatedParams(min_points=5, frames=2))
+    result = by_map.check(rig.runtime)
+    assert not result.ok
+    assert result.values["attached_points"] >= 10
+    tissue.freed = True
+    results = []
+    for _ in range(2):
+        next_scene(rig)
+        results.append(by_map.check(rig.runtime).ok)
+        assert not by_scene.check(rig.runtime).ok  # 31 boundary points: the Scene rule waits
+    assert results == [False, True]
+    assert by_map.check(rig.runtime).values["uncut_covered"] == 0
+
+
+def test_the_map_does_not_separate_while_an_instrument_hides_an_uncut_stretch() -> None:
+    tissue = Tissue()
+    tissue.freed = True
+    tool = np.zeros(SHAPE, dtype=bool)
+    end = BOUNDARY[-1]
+    u, v = (end[:2] / end[2] * 600.0 + [320.0, 256.0]).astype(int)
+    tool[v - 8:v + 8, u - 8:u + 8] = True  # over the uncut end of where it was attached
+    tissue.tool_over = tool
+    rig = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:16]))
+    separated = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
+    for _ in range(3):
+        next_scene(rig)
+        result = separated.check(rig.runtime)
+        assert not result.ok
+    assert "not seen clear of instruments since the last energy" in result.reason
+    tissue.tool_over = None  # the hook moved off: bare liver where it was attached
+    next_scene(rig)
+    assert separated.check(rig.runtime).ok
+
+
+def test_attached_boundary_counts_only_what_may_still_be_attached() -> None:
+    tissue = Tissue()
+    beside = [0.0, 0.0004, 0.0]  # the hook's path, 0.4 mm beside the boundary
+    rig = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:28] + beside))
+    left = AttachedBoundary(AttachedBoundaryParams(min_points=5))
+    result = left.check(rig.runtime)
+    assert not result.ok  # the 3 points past the cut, 1.1 mm and more from it
+    assert result.values == {"boundary_points": 31, "attached_points": 3}
+    rig = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:10]))
+    assert left.check(rig.runtime).ok
+    assert AttachedBoundary(AttachedBoundaryParams(min_points=5)).check(
+        rig_with(one_skill_tree("wait_for_scene", {"min_points": 0})).runtime).ok is False
+
+
+@pytest.mark.parametrize("dissected", [None, {}])
+def test_without_a_map_the_conditions_fall_back_to_the_scene(dissected: object) -> None:
+    rig = rig_with(one_skill_tree("wait_for_scene", {"min_points": 0}), LiveScenes(Tissue()))
+    rig.runtime.refresh_scene()
+    assert AttachedBoundary(AttachedBoundaryParams()).check(rig.runtime).ok
+    params = SeparatedParams(frames=1, dissected=dissected)  # type: ignore[arg-type]
+    assert Separated(params).check(rig.runtime).values["boundary_points"] == 31
+
+
+def toward_the_forceps(t: float, rig: Rig | None) -> Scene:
+    """The boundary from the hook (x = 10 mm) to past the forceps (x = -10 mm) and on."""
+    scene = make_scene(t, shape="straight", centre=(-0.005, 0.0, 0.095), n_points=31,
+                       latency=LATENCY)
+    return dataclasses.replace(scene, boundary_points=scene.boundary_points[::-1])
+
+
+@pytest.mark.parametrize("ahead", [None, "6 mm"])
+def test_clearance_ahead_ends_the_round_before_the_forceps_interlock(ahead: str | None) -> None:
+    """Twin seeds 28 and 46: the first round ran on toward the forceps until the 5 mm
+    interlock cut the energy, a failed round."""
+    params = {**FOLLOW, "clear_of": "psm2", "clearance": "8 mm", "dissected": None}
+    if ahead is not None:
+        params["clearance_ahead"] = ahead
+    rig = run(rig_with(one_skill_tree("follow_boundary", params, timeout="30 s"),
+                       LiveScenes(toward_the_forceps)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    gap = float(np.linalg.norm(camera_tip(rig, "psm1") - camera_tip(rig, "psm2")))
+    if ahead is None:
+        assert camera_tip(rig, "psm1")[0] < -0.015  # on past the forceps, to the end
+    else:
+        assert 0.0055 <= gap < 0.0075
