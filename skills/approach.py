@@ -83,7 +83,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from executive.geometry import Pose
 from executive.skill import Skill
 from executive.tree.units import Angle, Duration, Length, Speed
-from perception.scene import Scene, TrackState
+from perception.scene import Scene
 from skills.boundary_targets import first_target, nearest_point
 from skills.conditions import tool_points
 from skills.dissection_map import DissectedParams, dissection_of, remaining
@@ -92,8 +92,10 @@ from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     SceneCounter,
+    blind_travel_problem,
     finite_points,
     instrument_of,
+    measured_track,
     scene_problem,
     track_problem,
 )
@@ -183,15 +185,6 @@ def scene_target(scene: Scene, target: str, avoid: FloatArray | None = None,
     return first_target(points, avoid=avoid, clearance=clearance)
 
 
-def _measured(scene: Scene, instrument: str, correction: Any = None) -> bool:
-    """Whether the Scene *measured* the instrument (a confirmed track, not a coast): its anchor,
-    or with the arm's visual correction any keypoint that measures the bias."""
-    if correction is not None:
-        return bool(correction.track_state(scene) is TrackState.CONFIRMED)
-    estimate = scene.instruments.get(instrument)
-    return estimate is not None and estimate.tip_state is TrackState.CONFIRMED
-
-
 def waypoint_on_line(
     tip: npt.ArrayLike, goal: npt.ArrayLike, direction: npt.ArrayLike, line_tolerance: float
 ) -> FloatArray:
@@ -259,7 +252,7 @@ class Approach(Skill[ApproachParams]):
         correction = arm.correction
         lost = (track_problem(scene, self._instrument, correction)
                 if self.params.require_track else None)
-        if lost is None and _measured(scene, self._instrument, correction):
+        if lost is None and measured_track(scene, self._instrument, correction):
             self._last_tracked = arm.true_pose().position
             self._tracked_once = True
         elif (lost is not None and not self._tracked_once
@@ -356,21 +349,8 @@ class Approach(Skill[ApproachParams]):
                          self.params.dissected)
 
     def _blind_problem(self, arm: Any, tip: FloatArray, goal: FloatArray) -> str | None:
-        """Why the tool may not go on without its track (``""``: no blind travel allowed), or
-        ``None`` when it may: a converged bias, goal and tip within ``blind_travel`` of where
-        the track was last measured."""
-        limit = self.params.blind_travel
-        if limit <= 0:
-            return ""
-        correction = arm.correction
-        if correction is not None and not correction.state.converged:
-            return "; the bias estimate has not converged, so no blind travel"
-        for what, point in (("goal", goal), ("tip", tip)):
-            away = float(np.linalg.norm(point - self._last_tracked))
-            if away > limit:
-                return (f"; the {what} is {away * 1e3:.1f} mm from where the track was last "
-                        f"measured > blind_travel {limit * 1e3:.1f} mm")
-        return None
+        return blind_travel_problem(arm.correction, {"goal": goal, "tip": tip},
+                                    self._last_tracked, self.params.blind_travel)
 
     def _correction_settled(self, arm: Any) -> bool:
         """Whether ``true_pose`` can be trusted for arrival: no correction in this run, a

@@ -40,6 +40,10 @@ FAILURE also on a missing or stale Scene, a boundary of fewer than two points ("
 lost"), and a lost tip track. Energy is not this skill's business: it runs in a ``parallel``
 with ``energize`` under the energy guard.
 
+With ``blind_travel`` and a converged bias estimate, a lost hook track does not end the round
+until the tip is that far from where the track was last measured (the approach's rule): the
+hook's tip goes under the edge it cuts, and the tip stays known from kinematics and the bias.
+
 With ``dissected``, targets are chosen only among the boundary points that may still be
 attached (:mod:`skills.dissection_map`): a stretch the hook has already cut over, or free edge
 that moved off where the boundary was attached, is no target. Without it the rounds re-follow
@@ -74,8 +78,10 @@ from skills.conditions import tool_points
 from skills.dissection_map import DissectedParams, dissection_of, remaining
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
+    blind_travel_problem,
     finite_points,
     instrument_of,
+    measured_track,
     scene_problem,
     track_problem,
 )
@@ -106,6 +112,10 @@ class FollowBoundaryParams(BaseModel):
         description="targets nearer than this skip the direction test (≤ the 2 mm tip "
                     "interlock, DESIGN §8.7)")
     require_track: bool = True
+    blind_travel: Length = Field(
+        default=0.0, ge=0, le=0.005,
+        description="with a converged bias, how far the tip may go from where the track was "
+                    "last measured while it is lost (0: a lost track fails at once)")
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
     clear_of: str | None = Field(
         default=None,
@@ -146,6 +156,9 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         self._travel: FloatArray | None = None
         self.targets_reached = 0
         self._ended_at: float | None = None
+        self._last_tracked: FloatArray = arm.true_pose().position
+        #: Ticks this activation moved on the converged bias while the track was lost.
+        self.blind_ticks = 0
 
     def on_tick(self) -> Status:
         p = self.params
@@ -153,10 +166,12 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         problem = scene_problem(scene, self.now(), p.max_scene_age)
         if problem is not None or scene is None:
             return self.fail(f"cannot follow the boundary: {problem}")
+        lost = None
         if p.require_track:
-            lost = track_problem(scene, self._instrument, self.arm(p.arm).correction)
-            if lost is not None:
-                return self.fail(f"lost track: {lost}")
+            correction = self.arm(p.arm).correction
+            lost = track_problem(scene, self._instrument, correction)
+            if lost is None and measured_track(scene, self._instrument, correction):
+                self._last_tracked = self.arm(p.arm).true_pose().position
         boundary = finite_points(scene.boundary_points)
         if boundary.shape[0] < 2:
             return self.fail(f"boundary lost ({boundary.shape[0]} points) after "
@@ -222,6 +237,18 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         if unsafe is not None:
             return self.fail(f"unsafe target: {unsafe} (tip {_mm(tip)} mm, target "
                              f"{_mm(self._target)} mm)")
+        if lost is not None:
+            # The hook's tip goes under the edge it cuts and its other keypoints lie behind the
+            # sac: on twin seed 40 only CentralHook was left, and it coasted out 14 rounds in a
+            # row. With a converged bias the tip is still known from the kinematics, and the
+            # interlocks (tip within 2 mm of the boundary) keep judging it.
+            # Only the tip is bounded: targets lie up to the 10 mm lookahead ahead, and the
+            # tip is re-checked on every tick of the way.
+            blind = blind_travel_problem(arm.correction, {"tip": tip}, self._last_tracked,
+                                         p.blind_travel)
+            if blind is not None:
+                return self.fail(f"lost track: {lost}{blind}")
+            self.blind_ticks += 1
         arm.servo_to(Pose(self._target, self._rotation), max_speed=p.speed)
         return Status.RUNNING
 

@@ -9,9 +9,11 @@ return a *reason* rather than raising, so that a skill fails with it (``self.fai
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from perception.scene import Scene, TrackState
 
@@ -65,6 +67,34 @@ def track_problem(scene: Scene, instrument: str, correction: Any = None) -> str 
         return f"{instrument} tip track lost ({estimate.tip_state.value})"
     if not np.all(np.isfinite(estimate.tip)):
         return f"{instrument} tip track is not finite"
+    return None
+
+
+def measured_track(scene: Scene, instrument: str, correction: Any = None) -> bool:
+    """Whether the Scene *measured* the instrument (a confirmed track, not a coast): its anchor,
+    or with the arm's visual correction any keypoint that measures the bias."""
+    if correction is not None:
+        return bool(correction.track_state(scene) is TrackState.CONFIRMED)
+    estimate = scene.instruments.get(instrument)
+    return estimate is not None and estimate.tip_state is TrackState.CONFIRMED
+
+
+def blind_travel_problem(correction: Any, points: Mapping[str, npt.ArrayLike],
+                         last_tracked: npt.ArrayLike, limit: float) -> str | None:
+    """Why a tool may not go on without its track (``""``: no blind travel allowed), or
+    ``None`` when it may: a converged bias estimate (or no correction in the run), and each of
+    ``points`` (name → position: the goal, the tip) within ``limit`` of where the track was
+    last measured."""
+    if limit <= 0:
+        return ""
+    if correction is not None and not correction.state.converged:
+        return "; the bias estimate has not converged, so no blind travel"
+    anchor = np.asarray(last_tracked, dtype=np.float64)
+    for what, point in points.items():
+        away = float(np.linalg.norm(np.asarray(point, dtype=np.float64) - anchor))
+        if away > limit:
+            return (f"; the {what} is {away * 1e3:.1f} mm from where the track was last "
+                    f"measured > blind_travel {limit * 1e3:.1f} mm")
     return None
 
 

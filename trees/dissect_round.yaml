@@ -94,6 +94,9 @@ root:
                   # above: without it, staying on the piece re-followed free edge with energy,
                   # on the liver (seed 43: collateral 8 -> 124 mm^2; docs/skills.md).
                   stay_on_piece: true
+                  # as follow_boundary's below: a start within 5 mm of where the hook was last
+                  # seen is reached on the converged bias
+                  blind_travel: 5 mm
 
           - guard:
               name: energy_interlocks
@@ -135,6 +138,11 @@ root:
                             end_dwell: 0.4 s
                             # targets only where the boundary may still be attached
                             dissected: {}
+                            # The hook's tip goes under the edge it cuts and the rest of it
+                            # lies behind the sac: with one keypoint left its track coasts out
+                            # (seed 40: 14 rounds failed "lost track"). On the converged bias
+                            # the tip may go on 5 mm from where it was last measured.
+                            blind_travel: 5 mm
                     - skill: energize
                       # trace: where energy went, into the dissection map, for the next round
                       # and for `separated`

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from executive.geometry import Pose
 from executive.supervisor import RunState
 from executive.testing import Rig, make_scene
 from executive.tree.diagnostics import TreeLoadError
@@ -196,3 +197,37 @@ def test_start_at_tip_does_not_start_a_round_beside_the_forceps() -> None:
     forceps = points[:1]
     assert nearest_point(points, tip, within=0.002, avoid=forceps,
                          clearance=0.008) is None  # all near ones too close
+
+
+class HookHiddenPast(LiveScenes):
+    """The rig's Scenes, without the hook once it is past ``x`` (its tip under the edge it
+    cuts and the rest of it behind the sac, as on twin seed 40)."""
+
+    def __init__(self, x: float) -> None:
+        super().__init__(boundary_here)
+        self.x = x
+
+    def __call__(self, now: float) -> Scene:
+        scene = super().__call__(now)
+        if self.rig is None or camera_tip(self.rig, "psm1")[0] < self.x:
+            return scene
+        hidden = {k: v for k, v in scene.instruments.items() if k != "pch"}
+        return dataclasses.replace(scene, instruments=hidden)
+
+
+HOOK_BIAS = {"psm1": Pose.from_translation([0.003, 0.0, 0.0])}  # 3 mm kinematic error
+
+
+@pytest.mark.parametrize(("blind", "fails_beyond"), [("0 mm", 0.015), ("3 mm", 0.018)])
+def test_a_lost_hook_track_is_followed_blind_only_within_blind_travel(
+        blind: str, fails_beyond: float) -> None:
+    params = {**FOLLOW, "blind_travel": blind}
+    rig = run(rig_with(one_skill_tree("follow_boundary", params), HookHiddenPast(0.015),
+                       bias=HOOK_BIAS))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("lost track: pch")
+    tip_x = camera_tip(rig, "psm1")[0]
+    assert fails_beyond - 0.0005 <= tip_x <= fails_beyond + 0.001
+    if blind != "0 mm":
+        assert "blind_travel 3.0 mm" in detail
