@@ -28,8 +28,14 @@ front of or behind it:
   learned mask's edge, read 8 mm deep, and the monitor stopped the run.
 
 This is nearest-neighbour association of the measurement with the track, among the depths the
-window actually holds: a layer that is not there is never made up, and without a prior (no
-confirmed track) the window median decides as before. A track that is itself wrong loses its
+window actually holds: a layer that is not there is never made up. Without a prior (no
+confirmed track), a window of the tool's *own* pixels (``mask`` given) whose median lies in
+front of a second layer of them (``two_layer_fraction`` of its points more than
+``prior_layer`` behind it) is unmeasured: both layers are the tool, and on seed 24 the front
+one was the shaft over the keypoint, not the keypoint. Only layers *behind* count: with
+either side counted, the PCH anchor in the twin accuracy test's facing pose (seed 1) was
+unmeasured on every frame and never tracked. Without a mask the other layer is taken for
+background and the majority decides as before. A track that is itself wrong loses its
 measurements, coasts and is lost after ``max_missed`` frames; the next one starts from what
 the window shows. Cutting the window to the depth of the keypoint's own pixel instead fails
 where that pixel is the outlier.
@@ -76,6 +82,16 @@ class LiftingParams(BaseModel):
         gt=0.0,
         description="with a prior: a window median this far in depth from it is a second layer, "
         "and the points within this depth of the prior are measured instead, metres",
+    )
+
+    two_layer_fraction: float = Field(
+        0.2,
+        gt=0.0,
+        le=1.0,
+        description="with a mask and without a prior: a window with at least this fraction of "
+        "its own points (and min_valid) more than prior_layer behind its median holds two "
+        "layers of the tool, and the keypoint is unmeasured rather than measured on the front "
+        "(majority) one",
     )
 
     @field_validator("window")
@@ -191,4 +207,24 @@ def lift_points(
         out[i] = _robust_median(points, params)
         if prior_rows is not None and np.isfinite(prior_rows[i]).all():
             out[i] = _at_prior_layer(points, out[i], prior_rows[i], params)
+        elif own is not None and _two_layers(points, out[i], params):
+            out[i] = np.nan
     return out
+
+
+def _two_layers(points: FloatArray, lifted: FloatArray, params: LiftingParams) -> bool:
+    """Whether a window measured with no prior holds a second depth layer of the tool behind
+    the one its median took.
+
+    Which layer the keypoint is on, only a prior can tell (module docstring); without one the
+    majority was taken, and a new track started there. Twin seed 24: PCH RightScrewTop lifted
+    12-13 mm nearer the camera, onto the tool's own shaft in front of it, as a new track,
+    confirmed three frames later, and the vision/kinematics monitor stopped the run; with this
+    rule the run went on and finished. (Seed 56's TipHook, 28 mm off, is not this case: its
+    whole window lay on the shaft, one layer; see docs/status.md.)
+    """
+    if not np.isfinite(lifted).all() or points.shape[0] == 0:
+        return False
+    off = points[:, 2] - lifted[2] > params.prior_layer  # own pixels behind the median
+    count = int(np.count_nonzero(off))
+    return count >= params.min_valid and count >= params.two_layer_fraction * points.shape[0]

@@ -80,6 +80,12 @@ class TrackingParams(BaseModel):
     measurement_noise: float = Field(0.001, gt=0.0, description="stereo keypoint std, metres")
     initial_velocity_std: float = Field(0.02, gt=0.0, description="m/s, about the top speed")
     gate_probability: float = Field(0.99, gt=0.0, lt=1.0, description="chi-square gate, 3 DoF")
+    max_speed: float = Field(
+        0.03, gt=0.0,
+        description="m/s: a measurement further from the track's last fix than this speed "
+        "allows (plus jump_margin) is a misdetection, whatever the gate says. 1.5x the dVRK's "
+        "20 mm/s repositioning cap (DESIGN §8.3)")
+    jump_margin: float = Field(0.003, ge=0.0, description="metres, added to max_speed's reach")
     confirm_hits: int = Field(3, ge=1)
     max_missed: int = Field(5, ge=1, description="a confirmed track is LOST after this many")
     tentative_max_missed: int = Field(1, ge=1, description="a tentative track is LOST after")
@@ -227,6 +233,7 @@ class KeypointTracker:
         self.last_mahalanobis_sq: float | None = None
         self._model_dt = math.nan
         self._model = constant_velocity_model(0.0, self.params.process_noise)
+        self._fix: tuple[float, FloatArray] | None = None  # stamp and position of the last update
 
     @property
     def track(self) -> KeypointTrack | None:
@@ -264,6 +271,7 @@ class KeypointTracker:
         else:
             self._kf = _FilterpyKalman(x0, P0, self._R)
         self._stamp = stamp
+        self._fix = (stamp, z.copy())
         self.state = TrackState.CONFIRMED if self.params.confirm_hits <= 1 else TrackState.TENTATIVE
         self.hits, self.missed = 1, 0
 
@@ -294,11 +302,12 @@ class KeypointTracker:
             S = P[:3, :3] + self._R
             d2 = float(innovation @ np.linalg.solve(S, innovation))
             self.last_mahalanobis_sq = d2
-            if d2 > self._gate:
+            if d2 > self._gate or self._too_far(stamp, z):
                 self.last_gated = True
                 z = None
         if z is not None:
             self._kf.update(z)
+            self._fix = (stamp, self._kf.state[:3].copy())
             self.hits += 1
             self.missed = 0
             if self.state == TrackState.COASTING or self.hits >= self.params.confirm_hits:
@@ -313,6 +322,22 @@ class KeypointTracker:
             else:
                 self.state = TrackState.COASTING
         return self.track
+
+
+    def _too_far(self, stamp: float, z: FloatArray) -> bool:
+        """Whether ``z`` lies further from the last fix than the instrument can have moved.
+
+        The gate alone does not bound it: a coasting track's covariance grows with the
+        constant-velocity model's process noise, and after four missed frames the 99 % gate
+        spanned 60-70 mm. Twin seed 56: the hook's only tracked keypoint, TipHook, coasted
+        0.4 s and then took a measurement 28.4 mm off (the window lifted onto what lay behind
+        the tip); the vision/kinematics monitor stopped the run.
+        """
+        if self._fix is None:
+            return False
+        then, where = self._fix
+        reach = self.params.max_speed * max(stamp - then, 0.0) + self.params.jump_margin
+        return bool(np.linalg.norm(z - where) > reach)
 
 
 class InstrumentTracker:

@@ -122,6 +122,23 @@ def test_without_a_prior_the_window_median_keeps_the_majority_layer() -> None:
     assert abs(lift_point((u, v), cloud)[2] - 0.085) < 1e-9  # on the rim, 15 mm off
 
 
+def test_two_layers_of_the_tools_own_pixels_without_a_prior_are_unmeasured() -> None:
+    """Twin seed 24: PCH RightScrewTop lifted 12-13 mm nearer the camera, onto the tool's own
+    shaft in front of it, as a new track; the vision/kinematics monitor stopped the run. Both
+    layers are the tool's pixels: which one the keypoint is on, only a prior can tell."""
+    cloud, u, v = _two_layers()
+    own = np.ones(cloud.shape[:2], dtype=bool)  # rim and screw: both the instrument's pixels
+    assert np.isnan(lift_point((u, v), cloud, mask=own)).all()
+    prior = _plane()[v, u]
+    assert abs(lift_point((u, v), cloud, mask=own, prior=prior)[2] - 0.1) < 1e-9
+    one_layer = _plane()
+    assert np.isfinite(lift_point((u, v), one_layer, mask=own)).all()
+    # a minority below two_layer_fraction (4 of 25 pixels) is still rejected as outliers
+    few = _plane()
+    few[v - 2, u - 2 : u + 2] *= 0.085 / 0.1
+    assert abs(lift_point((u, v), few, mask=own)[2] - 0.1) < 0.001
+
+
 def test_a_confirmed_tracks_prior_measures_the_layer_it_is_on() -> None:
     cloud, u, v = _two_layers()
     prior = _plane()[v, u] + np.array([0.0003, 0.0, 0.0012])  # predicted 1.2 mm off in depth

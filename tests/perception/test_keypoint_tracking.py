@@ -335,3 +335,24 @@ def test_an_instruments_predictions_are_nan_where_no_track_is_confirmed() -> Non
     assert predicted.shape == (len(names), 3)
     np.testing.assert_allclose(predicted[0], START, atol=1e-6)
     assert np.isnan(predicted[1:]).all()
+
+
+def test_a_coasting_track_does_not_jump_further_than_the_instrument_can_move() -> None:
+    """Twin seed 56: TipHook, the hook's only tracked keypoint, coasted 0.4 s, then took a
+    measurement 28.4 mm off; the gate, widened by the coast, let it in, and the
+    vision/kinematics monitor stopped the run."""
+    params = TrackingParams()
+    tracker = KeypointTracker("TipHook", params)
+    here = np.array([0.0, 0.0, 0.1])
+    for k in range(5):
+        tracker.step(0.1 * k, here)
+    for k in range(5, 8):  # three frames hidden
+        tracker.step(0.1 * k, None)
+    assert tracker.state is TrackState.COASTING
+    tracker.step(0.8, here + [0.0, 0.0, -0.020])
+    assert tracker.last_gated  # 20 mm in 0.4 s: 50 mm/s, beyond what the tool can do
+    assert tracker.last_mahalanobis_sq is not None
+    assert tracker.last_mahalanobis_sq < params.gate_threshold  # the gate alone let it in
+    tracker.step(0.9, here + [0.002, 0.0, 0.0])  # where the tool can be: taken
+    assert tracker.state is TrackState.CONFIRMED
+    assert not tracker.last_gated
