@@ -10,7 +10,8 @@ guards on every tick, returning the values it decided on so a trip in the audit 
   Scenes, none of them with more than ``max_occluded`` of the gallbladder's contour hidden by
   instruments; with ``dissected``, by the dissection map instead (:mod:`skills.dissection_map`):
   fewer than ``min_points`` boundary points that may still be attached, and every point of the
-  attached map that energy has not been over bare (no gallbladder, no instrument there); or,
+  attached map that energy has not been over bare (no gallbladder, no instrument there); never
+  while the gallbladder runs out of the image (what lies beyond may be attached); or,
   with ``traction_key``, the last traction check (:mod:`skills.traction_check`) found the edge
   free.
 * ``attached_boundary(min_points, dissected)`` — the fresh Scene shows at least ``min_points``
@@ -52,7 +53,12 @@ from skills.dissection_map import (
     remaining_mask,
 )
 from skills.jaw import grasp_lost, jaw_age_problem, read_driver_jaw
-from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, finite_points, scene_problem
+from skills.scene_checks import (
+    DEFAULT_MAX_SCENE_AGE,
+    finite_points,
+    gallbladder_cut_off,
+    scene_problem,
+)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -171,16 +177,25 @@ class Separated(Condition[SeparatedParams]):
             # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated"
             # with four attachments left, beside the forceps and the hook, the rest beside bed.
             gone = points < self.params.min_points and hidden <= self.params.max_occluded
+        # What lies beyond the image's edge cannot be seen bare (twin seed 65: the neck's
+        # attachment lay below the image, outside the map, and the run was called separated).
+        cut_off = gallbladder_cut_off(scene)
+        gone = gone and cut_off == 0
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
             self._count = self._count + 1 if gone else 0
         values: dict[str, Any] = {"boundary_points": points, "frames": self._count,
-                                  "occluded_contour_fraction": round(hidden, 3)}
+                                  "occluded_contour_fraction": round(hidden, 3),
+                                  "gallbladder_at_image_edge_px": cut_off}
         if evidence is not None:
             values.update(attached_points=evidence.remaining, uncut_mapped=evidence.uncut,
                           uncut_unseen=evidence.unseen, uncut_covered=evidence.covered)
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
+        if cut_off:
+            return ConditionResult(
+                False, f"the gallbladder runs out of the image ({cut_off} px at its edge): "
+                "what lies beyond may still be attached", values)
         if evidence is not None:
             return ConditionResult(
                 False, f"{evidence.remaining} boundary points may still be attached; of "

@@ -98,6 +98,21 @@ def blind_travel_problem(correction: Any, points: Mapping[str, npt.ArrayLike],
     return None
 
 
+def gallbladder_cut_off(scene: Scene, border_px: int = 2) -> int:
+    """Gallbladder pixels within ``border_px`` of the image's edge (0 without a mask): an organ
+    that runs out of the image may be attached beyond it, where no boundary can be seen.
+
+    Twin seed 65: the neck's attachment lay 48 px below the image; the map never held it and
+    the run was called separated with it still holding.
+    """
+    mask = scene.masks.get("gallbladder")
+    if mask is None or mask.ndim != 2 or min(mask.shape) <= 2 * border_px:
+        return 0
+    k = border_px
+    inner = mask[k:-k, k:-k]
+    return int(np.count_nonzero(mask)) - int(np.count_nonzero(inner))
+
+
 class SceneCounter:
     """Recognises *new* Scenes (by capture stamp): "each new Scene" means each frame once."""
 

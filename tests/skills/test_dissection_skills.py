@@ -289,3 +289,28 @@ def test_clearance_ahead_ends_the_round_before_the_forceps_interlock(ahead: str 
         assert camera_tip(rig, "psm1")[0] < -0.015  # on past the forceps, to the end
     else:
         assert 0.0055 <= gap < 0.0075
+
+
+def test_a_gallbladder_that_runs_out_of_the_image_is_not_called_separated() -> None:
+    """Twin seed 65: the neck's attachment lay below the image, outside the map; the map's
+    evidence was bare and the run was called separated at 91 % cut."""
+    tissue = Tissue()
+    tissue.freed = True
+    base = tissue.__call__
+
+    def cut_off(t: float, rig: Rig | None) -> Scene:
+        scene = base(t, rig)
+        mask = np.array(scene.masks["gallbladder"])
+        mask[-1, 300:340] = True  # the sac reaches the bottom edge
+        return dataclasses.replace(scene, masks={"gallbladder": mask})
+
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0}),
+                            LiveScenes(cut_off)), DissectionMap(BOUNDARY, cut=BOUNDARY[:16]))
+    rig.runtime.refresh_scene()
+    separated = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
+    result = separated.check(rig.runtime)
+    assert not result.ok
+    assert result.reason.startswith("the gallbladder runs out of the image (40 px at its edge)")
+    in_view = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:16]))
+    again = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
+    assert again.check(in_view.runtime).ok
