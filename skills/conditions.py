@@ -172,7 +172,12 @@ class Separated(Condition[SeparatedParams]):
             # shows as boundary, and where the boundary was attached and not cut over the liver
             # was seen bare since the last energy (an attachment perception does not report as
             # boundary still shows as gallbladder there; one an instrument hides is unknown).
-            gone = evidence.remaining < self.params.min_points and evidence.bare
+            # And the edge has left where it was attached, cut over or not: the trace is where
+            # the executive believed the hook was. Uncorrected, 5 mm of bias put it beside the
+            # boundary, energy cut nothing, and the trace counted the whole boundary as cut
+            # (seed 60, --no-visual-correction: "separated" at 9 %).
+            gone = (evidence.remaining < self.params.min_points and evidence.bare
+                    and evidence.in_place < self.params.min_points)
         else:
             # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated"
             # with four attachments left, beside the forceps and the hook, the rest beside bed.
@@ -189,7 +194,8 @@ class Separated(Condition[SeparatedParams]):
                                   "gallbladder_at_image_edge_px": cut_off}
         if evidence is not None:
             values.update(attached_points=evidence.remaining, uncut_mapped=evidence.uncut,
-                          uncut_unseen=evidence.unseen, uncut_covered=evidence.covered)
+                          uncut_unseen=evidence.unseen, uncut_covered=evidence.covered,
+                          boundary_in_place=evidence.in_place)
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
         if cut_off:
@@ -198,7 +204,8 @@ class Separated(Condition[SeparatedParams]):
                 "what lies beyond may still be attached", values)
         if evidence is not None:
             return ConditionResult(
-                False, f"{evidence.remaining} boundary points may still be attached; of "
+                False, f"{evidence.remaining} boundary points may still be attached "
+                f"({evidence.in_place} where the boundary was attached, cut over or not); of "
                 f"{evidence.uncut} mapped attached points not cut over, {evidence.unseen} not "
                 f"seen clear of instruments since the last energy and {evidence.covered} under "
                 f"gallbladder when last seen; separated in {self._count} of "

@@ -161,6 +161,7 @@ class MapView:
     tissue: BoolArray  # gallbladder pixels within the margin: the sac is still there
     hidden: BoolArray  # instrument pixels within the margin, or outside the image: unknown
     remaining: int  # the Scene's boundary points that may still be attached
+    in_place: int  # the Scene's boundary points within `near` of the map, cut over or not
 
 
 def look_up(scene: Scene, dissection: DissectionMap, params: DissectedParams) -> MapView | None:
@@ -176,6 +177,8 @@ def look_up(scene: Scene, dissection: DissectionMap, params: DissectedParams) ->
     uncut = (min_distances(points, dissection.cut) > params.cut_radius
              if dissection.cut.shape[0] else np.ones(n, dtype=bool))
     remaining_points = int(remaining_mask(scene.boundary_points, dissection, params).sum())
+    boundary = _points(scene.boundary_points)
+    in_place = int((min_distances(boundary, points) <= params.near).sum())
     uv = scene.project(points)
     assert uv is not None  # projection checked above
     height, width = gallbladder.shape
@@ -191,7 +194,7 @@ def look_up(scene: Scene, dissection: DissectionMap, params: DissectedParams) ->
         cols = slice(max(0, int(u) - r), int(u) + r + 1)
         tissue[k] = bool(gallbladder[rows, cols].any())
         hidden[k] = bool(instruments[rows, cols].any())
-    return MapView(uncut, tissue, hidden, remaining_points)
+    return MapView(uncut, tissue, hidden, remaining_points, in_place)
 
 
 @dataclass(frozen=True)
@@ -202,6 +205,7 @@ class AttachedEvidence:
     unseen: int  # of those, not seen free of instruments since the last energy
     covered: int  # of those, under gallbladder when last seen
     remaining: int  # the latest Scene's boundary points that may still be attached
+    in_place: int = 0  # the latest Scene's boundary points where the boundary was attached
 
     @property
     def bare(self) -> bool:
@@ -239,4 +243,5 @@ class BareWatch:
             unseen=int((uncut & ~self._seen).sum()),
             covered=int((uncut & self._seen & ~self._bare).sum()),
             remaining=view.remaining,
+            in_place=view.in_place,
         )
