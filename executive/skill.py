@@ -24,7 +24,9 @@ Guarantees, per activation:
 * an exception from the author's code is a FAULT, not a FAILURE: it is latched in the
   supervisor (which makes all devices safe before anything else), and the tree is stopped;
 * a :class:`~executive.errors.SafetyRefusal` (target outside the workspace, motion inhibited,
-  energy refused) is an expected FAILURE with the refusal as its reason;
+  energy refused) is an expected FAILURE with the refusal as its reason — except a command the
+  gate refused because the operator paused or aborted from their thread during this very tick:
+  the skill stays RUNNING, so a pause that lands mid-tick never fails the task;
 * ``__init__`` stores configuration only, so a tree can be built and rendered with no robot.
 """
 
@@ -39,7 +41,7 @@ from py_trees.common import Status
 from pydantic import BaseModel, ValidationError
 
 from executive.devices.interfaces import EnergyMode
-from executive.errors import SafetyRefusal
+from executive.errors import CommandInhibited, SafetyRefusal
 from executive.geometry import Pose
 from executive.runtime import Runtime
 from perception.scene import Scene
@@ -292,6 +294,17 @@ class Skill(py_trees.behaviour.Behaviour, Generic[P]):
             if status not in (Status.RUNNING, Status.SUCCESS, Status.FAILURE):
                 raise TypeError(f"on_tick returned {status!r}, not RUNNING/SUCCESS/FAILURE")
             return status
+        except CommandInhibited as refusal:
+            if supervisor is not None and not supervisor.motion_allowed:
+                # The operator paused (or aborted) from their thread while this tick ran, and
+                # the gate refused the command. That is the operator's stop, not the skill's
+                # failure: stay active. A pause holds everything and this activation goes on
+                # after resume; an abort halts the tree at the end of this tick.
+                self.runtime.events.event(
+                    "skill.command_inhibited", node=self.node_id, reason=str(refusal)
+                )
+                return Status.RUNNING
+            return self.fail(f"{type(refusal).__name__}: {refusal}")
         except SafetyRefusal as refusal:
             return self.fail(f"{type(refusal).__name__}: {refusal}")
         except Exception as exc:

@@ -279,3 +279,38 @@ root: {skill: scripted, params: {arm: psm1, outcome: running}}
     assert rig.state is RunState.ABORTED
     assert len(motion_commands(rig)) == before
     assert [c for c in rig.arms["psm1"].commands if c.kind == "servo_cp"][-1].t < rig.clock.now()
+    assert rig.named("node.end")[-1]["reason"] == "halted", "the operator's abort, not a failure"
+
+
+def test_a_pause_arriving_in_the_middle_of_a_tick_does_not_fail_the_skill() -> None:
+    """The console thread pauses between the skill's start of tick and its command: the gate
+    refuses the command, and the skill stays active and goes on after resume (CI saw the
+    stdin-scripted run fail 'command … refused: run is paused' before this)."""
+    rig = Rig.from_yaml("""
+name: t
+version: 1
+root: {skill: scripted, params: {arm: psm1, outcome: success, after: 6}}
+""").start()
+    rig.tick(2)
+    skill = rig.runner.root
+    original = skill.on_tick
+    paused_once = []
+
+    def pause_then_tick() -> Status:
+        if not paused_once:
+            paused_once.append(True)
+            rig.supervisor.pause(CommandSource.CONSOLE)  # as if from the console thread, now
+        return original()
+
+    skill.on_tick = pause_then_tick  # type: ignore[method-assign]
+    before = len(motion_commands(rig))
+    rig.tick()
+    assert rig.state is RunState.PAUSED
+    assert len(motion_commands(rig)) == before, "the refused command was not sent"
+    assert not rig.named("node.end"), "the skill is still active, not failed"
+    assert rig.named("skill.command_inhibited")
+    rig.supervisor.resume(CommandSource.CONSOLE)
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=20)
+    assert rig.state is RunState.SUCCEEDED
+    assert [e["reason"] for e in rig.named("node.end")] == ["succeeded"]
+    assert len(rig.named("node.start")) == 1
