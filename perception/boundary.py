@@ -142,6 +142,13 @@ class BoundaryParams(BaseModel):
     end_corner_chord: float = Field(
         0.003, gt=0.0, description="chord each side of a contour point for its turning, m"
     )
+    end_corner_span: float = Field(
+        0.012,
+        ge=0.0,
+        description="a corner ends the interface only if the contour also turns by more than "
+        "end_corner_deg between chords this long on each side (clipped to the run), m; a step "
+        "in the attached edge turns and turns back within it (0: no such test)",
+    )
     occluder_merge_px: int = Field(
         2, ge=0, description="gallbladder pieces this close to a shared instrument are one organ"
     )
@@ -1014,9 +1021,33 @@ def _between_end_corners(
     idx = np.nonzero(sharp)[0]
     groups = np.split(idx, np.nonzero(np.diff(idx) > 1)[0] + 1)
     apexes = [int(g[np.argmax(turning[g])]) for g in groups]
+    if params.end_corner_span > 0.0:
+        # An end turns away for good: the contour goes round the organ's end. A step in the
+        # attached edge (twin seed 30: the pull folded the sac, and its edge kinks 4 mm out
+        # and back down, turning 35-60 degrees twice) turns back within a few millimetres,
+        # and cutting there kept one piece of the interface or the other from Scene to
+        # Scene, so the round's start jumped 40 mm. Measured over the longer span, a step
+        # barely turns.
+        span = params.end_corner_span / metres_per_px
+        apexes = [i for i in apexes
+                  if _turning_deg(p, s, i, span) > params.end_corner_deg]
+        if not apexes:
+            return kept
     cuts = [0, *apexes, kept.size - 1]
     a0, b0 = max(pairwise(cuts), key=lambda ab: s[ab[1]] - s[ab[0]])
     return kept[a0 : b0 + 1]
+
+
+def _turning_deg(p: FloatArray, s: FloatArray, i: int, chord: float) -> float:
+    """The turning of the path ``p`` (arc length ``s``) at point ``i``, in degrees, between the
+    chords to the points ``chord`` before and after it along the path, clipped to its ends."""
+    back = np.array([np.interp(s[i] - chord, s, p[:, 0]), np.interp(s[i] - chord, s, p[:, 1])])
+    ahead = np.array([np.interp(s[i] + chord, s, p[:, 0]), np.interp(s[i] + chord, s, p[:, 1])])
+    a, b = p[i] - back, ahead - p[i]
+    norm = float(np.linalg.norm(a) * np.linalg.norm(b))
+    if norm <= 0.0:
+        return 0.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b) / norm))))
 
 
 def _merge_occluded_pieces(

@@ -439,3 +439,39 @@ def test_fewer_than_the_minimum_points_is_degraded_not_hidden() -> None:
     assert restricted.boundary_count < 5
     assert restricted.quality is BoundaryQuality.DEGRADED
     assert any("boundary points" in note for note in restricted.notes)
+
+
+def _stepped_interface() -> tuple[SyntheticScene, np.ndarray, np.ndarray, int]:
+    """A straight interface (along v, liver towards -u) whose lower half steps 4 mm out onto
+    the liver, as twin seed 30's edge did where the pull folded the sac."""
+    scene = make_scene(shape="d", angle_deg=90.0, semi_axes=(130.0, 50.0))
+    cu, cv = (int(x) for x in np.round(scene.centre_px))
+    step_px = round(FOCAL * 0.004 / 0.1)  # 4 mm at the 100 mm working distance
+    band = np.zeros_like(scene.gallbladder)
+    band[cv:cv + 120, cu - step_px:cu] = True  # flat on the liver: the cloud there is the liver's
+    gallbladder, liver = scene.gallbladder | band, scene.liver & ~band
+    return scene, gallbladder, liver, step_px
+
+
+def test_a_step_in_the_attached_edge_is_not_an_end_of_the_interface() -> None:
+    scene, gallbladder, liver, step_px = _stepped_interface()
+    cu, cv = scene.centre_px
+    result = extract_boundary(gallbladder, liver, None, scene.cloud)
+    assert result.ok, result.error
+    u, v = result.boundary_pixels[:, 0], result.boundary_pixels[:, 1]
+    upper, lower = v < cv - 10, v > cv + 10
+    assert np.all(np.abs(u[upper] - cu) <= 2), "the upper piece is the original edge"
+    assert np.all(np.abs(u[lower] - (cu - step_px)) <= 2), "the lower piece the stepped one"
+    assert v.min() < cv - 100, "the upper piece, from its end"
+    assert v.max() > cv + 100, "the lower piece, to its end"
+
+
+def test_without_the_span_test_a_step_cuts_the_interface_in_two() -> None:
+    """The rule the span test refines: a corner over 3 mm chords alone cuts at the step."""
+    scene, gallbladder, liver, _ = _stepped_interface()
+    cv = scene.centre_px[1]
+    result = extract_boundary(gallbladder, liver, None, scene.cloud,
+                              BoundaryParams(end_corner_span=0.0))
+    assert result.ok, result.error
+    v = result.boundary_pixels[:, 1]
+    assert v.min() > cv - 10 or v.max() < cv + 10, "one piece only"
