@@ -82,6 +82,11 @@ DEFAULT_ANCHOR_OFFSETS: dict[str, tuple[float, float, float]] = {
 #: ≈ 0.35 mm over their lever arms; 1 mm leaves room for that and for lifting noise.
 DEFAULT_MAX_SPREAD = 0.001
 
+#: How near the converged bias a sample must lie to settle a disagreement between keypoints
+#: (metres): the bias drifts by far less between Scenes, and a misread keypoint is millimetres
+#: off (builtin seed 71: a LeftScrew lifted 7 mm off, beside a TipHook within 0.4 mm).
+DEFAULT_PRIOR_GATE = 0.002
+
 
 def consensus_residual(samples: list[FloatArray], max_spread: float) -> FloatArray | None:
     """The mean of the bias samples within ``max_spread`` of their (per-axis) median.
@@ -135,6 +140,16 @@ class VisualCorrection:
         max_spread: how far a keypoint's sample may lie from the samples' median, metres.
         track_only: keypoints of ``keypoint_offsets`` that count for :meth:`track_state` but
             give no bias sample.
+        prior_gate: when the keypoints disagree (no consensus) and the bias has converged, the
+            samples within this distance of it decide, metres.
+
+    A keypoint whose sample lay further than ``max_spread`` from a Scene's consensus is
+    *suspect*: it gives no sample until a consensus finds it agreeing again or its track is
+    lost or new. Without that memory a keypoint outvoted while others were seen is believed
+    as soon as it is the only one: builtin seed 71 lifted a PCH screw 7 mm off for two
+    seconds, outvoted beside the TipHook, and when the TipHook coasted the screw alone put the
+    hook 8.4 mm from its kinematics and the vision/kinematics monitor faulted the run. A true
+    shift of the kinematics moves every keypoint alike, so they agree and are measured.
     """
 
     def __init__(
@@ -149,6 +164,7 @@ class VisualCorrection:
         history: int = 64,
         max_spread: float = DEFAULT_MAX_SPREAD,
         track_only: Collection[str] = (),
+        prior_gate: float = DEFAULT_PRIOR_GATE,
     ) -> None:
         self.driver = driver
         self.instrument = instrument
@@ -162,6 +178,9 @@ class VisualCorrection:
         self.enabled = enabled
         self.max_spread = float(max_spread)
         self.track_only = frozenset(track_only)
+        self.prior_gate = float(prior_gate)
+        #: keypoints last seen disagreeing with a consensus (see the class docstring)
+        self.suspect: set[str] = set()
         self.estimator = KinematicBiasEstimator(params)
         self._stamps: deque[float] = deque(maxlen=history)
         self._poses: deque[Pose] = deque(maxlen=history)
@@ -199,19 +218,37 @@ class VisualCorrection:
         estimate = scene.instruments.get(self.instrument)
         if estimate is None:
             return None
-        samples = []
+        for name in list(self.suspect):
+            track = estimate.tracks.get(name)
+            if track is None or track.state in (TrackState.LOST, TrackState.TENTATIVE):
+                self.suspect.discard(name)  # a new track: a new measurement
+        samples: dict[str, FloatArray] = {}
+        anchor = self.anchor or "anchor"
         if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
             kinematic = self._point_at(scene.stamp, self.anchor_offset)
             if kinematic is not None and np.all(np.isfinite(estimate.tip)):
-                samples.append(np.asarray(estimate.tip, dtype=np.float64) - kinematic)
+                samples[anchor] = np.asarray(estimate.tip, dtype=np.float64) - kinematic
         for name, offset in self.keypoint_offsets.items():
             track = estimate.tracks.get(name)
             if name in self.track_only or track is None or track.state is not TrackState.CONFIRMED:
                 continue
             kinematic = self._point_at(scene.stamp, offset)
             if kinematic is not None and np.all(np.isfinite(track.position)):
-                samples.append(np.asarray(track.position, dtype=np.float64) - kinematic)
-        return consensus_residual(samples, self.max_spread)
+                samples[name] = np.asarray(track.position, dtype=np.float64) - kinematic
+        trusted = [sample for name, sample in samples.items() if name not in self.suspect]
+        residual = consensus_residual(trusted, self.max_spread)
+        prior = self.estimator.estimate
+        if residual is None and len(trusted) >= 2 and prior.converged and prior.bias is not None:
+            near = [sample for sample in trusted
+                    if np.linalg.norm(sample - prior.bias) <= self.prior_gate]
+            residual = consensus_residual(near, self.max_spread)
+        if residual is not None and len(samples) >= 2:
+            for name, sample in samples.items():
+                if np.linalg.norm(sample - residual) > self.max_spread:
+                    self.suspect.add(name)
+                else:
+                    self.suspect.discard(name)
+        return residual
 
     def _point_at(self, stamp: float, offset: FloatArray) -> FloatArray | None:
         """Where the kinematics put the tool-frame point ``offset`` at ``stamp`` (linearly

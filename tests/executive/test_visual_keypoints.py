@@ -191,3 +191,61 @@ def test_a_track_only_keypoint_shows_the_tool_but_measures_no_bias() -> None:
     assert c.track_state(scene(1.2, seen)) is TrackState.CONFIRMED
     assert c.state.samples == 0
     assert c.last_residual is None
+
+
+SCREW_MISREAD = np.array([-0.0065, 0.005, -0.0006])  # builtin seed 71: a screw lifted 7 mm off
+
+
+def converged() -> tuple[VisualCorrection, StubDriver]:
+    c, driver = correction()
+    feed(c, driver, {"CentralScrew": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}, n=30)
+    assert c.state.converged
+    return c, driver
+
+
+def test_a_keypoint_outvoted_beside_others_is_not_believed_alone_afterwards() -> None:
+    c, driver = converged()
+    both = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+    driver.stamp = 3.0
+    c.update(scene(3.0, both, misread={"LeftScrewTop": SCREW_MISREAD}))
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS, atol=1e-9), "the one near the converged bias"
+    assert c.suspect == {"LeftScrewTop"}
+    alone = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.COASTING}
+    driver.stamp = 3.1
+    c.update(scene(3.1, alone, misread={"LeftScrewTop": SCREW_MISREAD}))
+    assert c.last_residual_stamp == 3.0, "no measurement from the suspect screw alone"
+    assert c.tracked(scene(3.1, alone, misread={"LeftScrewTop": SCREW_MISREAD})) is None
+    assert c.state.bias is not None
+    assert np.allclose(c.state.bias, BIAS, atol=1e-6)
+
+
+def test_a_suspect_keypoint_is_trusted_again_once_it_agrees_or_its_track_is_new() -> None:
+    c, driver = converged()
+    both = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+
+    def update(stamp: float, visible: dict[str, TrackState], misread: bool) -> None:
+        driver.stamp = stamp
+        c.update(scene(stamp, visible, misread={"LeftScrewTop": SCREW_MISREAD} if misread else {}))
+
+    update(3.0, both, misread=True)
+    assert c.suspect == {"LeftScrewTop"}
+    update(3.1, both, misread=False)  # read right again, beside the TipHook
+    assert c.suspect == set()
+    update(3.2, both, misread=True)
+    assert c.suspect == {"LeftScrewTop"}
+    update(3.3, {"LeftScrewTop": TrackState.LOST, "TipHook": TrackState.CONFIRMED}, misread=True)
+    assert c.suspect == set(), "a lost track starts again as a new measurement"
+
+
+def test_a_true_shift_of_the_kinematics_still_reaches_the_monitor() -> None:
+    """Every keypoint moves alike: they agree, nothing is suspect, the residual shows it."""
+    c, driver = converged()
+    driver.stamp = 3.0
+    shift = np.array([0.009, 0.0, 0.0])
+    seen = {"CentralScrew": TrackState.CONFIRMED, "LeftScrewTop": TrackState.CONFIRMED,
+            "TipHook": TrackState.CONFIRMED}
+    c.update(scene(3.0, seen, misread=dict.fromkeys(seen, shift)))
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
+    assert c.suspect == set()
