@@ -176,7 +176,12 @@ class Separated(Condition[SeparatedParams]):
             # the executive believed the hook was. Uncorrected, 5 mm of bias put it beside the
             # boundary, energy cut nothing, and the trace counted the whole boundary as cut
             # (seed 60, --no-visual-correction: "separated" at 9 %).
-            gone = (evidence.remaining < self.params.min_points and evidence.bare
+            # A few covered points are allowed when nothing else shows attachment: with every
+            # attachment cut the freed edge settled within the 3 mm margin of 3 of 15 uncut
+            # points and stayed there (seed 75, --bias-mm 5: 23 passes, never separated).
+            allowed = 0 if self.params.dissected is None else self.params.dissected.max_covered
+            gone = (evidence.remaining < self.params.min_points
+                    and evidence.bare_but(allowed)
                     and evidence.in_place < self.params.min_points)
         else:
             # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated"

@@ -119,6 +119,11 @@ class DissectedParams(BaseModel):
         default=0.003, ge=0, le=0.005,
         description="separation: no gallbladder or instrument pixel this near (at the point's "
                     "depth) where an uncut attached point projects")
+    max_covered: int = Field(
+        default=4, ge=0,
+        description="separation: this many uncut attached points (of the 0.5 mm map: 2 mm) "
+                    "may still show gallbladder within the margin — a freed edge that settled "
+                    "beside them — where nothing else says attached")
 
 
 def dissection_of(runtime: Runtime) -> DissectionMap | None:
@@ -210,7 +215,12 @@ class AttachedEvidence:
     @property
     def bare(self) -> bool:
         """Every uncut point was seen since the last energy, and bare when last seen."""
-        return self.unseen == 0 and self.covered == 0
+        return self.bare_but(0)
+
+    def bare_but(self, max_covered: int) -> bool:
+        """Every uncut point was seen since the last energy, and at most ``max_covered`` of
+        them showed gallbladder when last seen."""
+        return self.unseen == 0 and self.covered <= max_covered
 
 
 class BareWatch:

@@ -175,3 +175,31 @@ def test_scene_projection_is_the_pinhole() -> None:
 def test_the_map_prints_its_size_not_its_points() -> None:
     n = thin(ATTACHED).shape[0]
     assert repr(DissectionMap(ATTACHED)) == f"DissectionMap(attached={n} points, cut=0 points)"
+
+
+def _blob_at(x: float, width_px: int = 1) -> np.ndarray:
+    mask = np.zeros(SHAPE, dtype=bool)
+    u, v = pixels(np.array([[x, 0.0, DEPTH]]))[0].astype(int)
+    mask[v - width_px:v + width_px + 1, u - width_px:u + width_px + 1] = True
+    return mask
+
+
+def test_a_freed_edge_settled_beside_a_few_uncut_points_still_counts_as_bare() -> None:
+    """Seed 75 (--bias-mm 5): every attachment cut, the freed edge within the margin of 3 of
+    the 15 uncut points; nothing showed as boundary there."""
+    dissection = DissectionMap(ATTACHED).with_cut(line(-0.02, 0.0))
+    drifted = line(-0.02, 0.02, y=-0.006)
+    beside = gallbladder_beside(drifted) | _blob_at(0.0215)  # 3 points within 3 mm of it
+    evidence = evidence_of(scene(drifted, beside), dissection=dissection)
+    assert evidence.covered == 3
+    assert not evidence.bare
+    assert evidence.bare_but(PARAMS.max_covered)
+
+
+def test_gallbladder_over_a_longer_uncut_stretch_is_still_evidence_of_attachment() -> None:
+    dissection = DissectionMap(ATTACHED).with_cut(line(-0.02, 0.0))
+    drifted = line(-0.02, 0.02, y=-0.006)
+    over = gallbladder_beside(drifted) | gallbladder_beside(line(0.014, 0.02), width_px=3)
+    evidence = evidence_of(scene(drifted, over), dissection=dissection)
+    assert evidence.covered > PARAMS.max_covered
+    assert not evidence.bare_but(PARAMS.max_covered)
