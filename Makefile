@@ -10,8 +10,8 @@ RUN_OUT ?= runs/latest
 # (the project's own networks, no ground truth), supervised with the checkpoint auto-confirmed.
 # `surgex run` exits 0 only when the dissection succeeds; `make run` reports how it ended and
 # where its audit log and metrics are, and fails only when the run could not be made at all
-# (exit status 2 and up, or no summary written: bad arguments, a crash). The twin does not yet
-# finish a dissection (docs/status.md), so today the report says "failed".
+# (exit status 2 and up, or no summary written: bad arguments, a crash). On seed 30 the
+# builtin run does not finish today (docs/status.md), so the report says "failed".
 RUN_TREE ?= trees/cholecystectomy_dissection.yaml
 RUN_SEED ?= 30
 RUN_PERCEPTION ?= builtin
