@@ -9,9 +9,9 @@ physics so a perception thread may capture while the tick loop steps.
 Tissue models (all driven by MuJoCo state, the physics itself is MuJoCo's):
 
 * grasp: when the FBF jaws close through the hold angle with flex vertices inside the jaw
-  volume, the nearest ones are connected to the jaw body (``connect`` equalities switched on
-  with the anchor where each vertex is). Nothing inside → nothing grasped; the jaw then closes
-  to 0 and shows no tissue effort.
+  volume, the flex triangle under the jaws' centre and the nearest others are connected to the
+  jaw body (``connect`` equalities switched on with the anchor where each vertex is). Nothing
+  inside → nothing grasped; the jaw then closes to 0 and shows no tissue effort.
 * tear: when the grasp equalities' constraint force exceeds ``tear_force`` for ``tear_time``
   the grasp slips (equalities off).
 * cut: an attachment (its strand, vertex to liver anchor: :meth:`World.attachment_nearest`)
@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 from executive.devices.interfaces import EnergyMode
 from executive.geometry import Pose
 from sim.anatomy import Anatomy, generate
-from sim.config import SimConfig
+from sim.config import GraspConfig, SimConfig
 from sim.esu import SimEnergyUnit
 from sim.model import BED_LIFT, VISIBLE_GROUP, build_model
 from sim.psm import SimPSM
@@ -269,7 +269,14 @@ class SimWorld:
             self.grasp_events.append(GraspEvent(self.time, "miss"))
             return
         order = np.argsort(np.linalg.norm(local[candidates], axis=1), kind="stable")
-        chosen = candidates[order[: g.max_vertices]]
+        # The element under the jaws' centre comes first: the sac's material between the jaws
+        # moves with that element's three vertices, and on the 5-8 mm grid the jaw volume
+        # often holds one vertex alone, which left the rest of the bite free (builtin seed 30:
+        # the sac folded about the one held vertex and the pull stalled at 1.2 mm true
+        # deviation where the oracle's two-vertex bite reached 0.55 mm).
+        under = self._element_under(local, g)
+        rest = [int(v) for v in candidates[order] if int(v) not in under]
+        chosen = np.array((list(under) + rest)[: g.max_vertices], dtype=np.int64)
         for v in chosen:
             e = self.grasp_eq[v]
             self.model.eq_data[e, 0:3] = 0.0
@@ -278,6 +285,37 @@ class SimWorld:
         self.grasped = tuple(int(v) for v in chosen)
         self._over_tension = 0.0
         self.grasp_events.append(GraspEvent(self.time, "grasp", self.grasped))
+
+    def _element_under(self, local: FloatArray, g: GraspConfig) -> tuple[int, ...]:
+        """The vertices of the flex triangle under the jaws' centre, nearest first.
+
+        ``local`` holds every vertex in the jaw frame, whose origin is the jaws' centre. The
+        triangle is the one whose plane the centre projects into (barycentric coordinates all
+        non-negative) within the jaw volume's half-width of that plane; the nearest such
+        plane wins. None (the centre is off the sheet or beyond its edge): ``()``.
+        """
+        tri = local[self.anatomy.triangles]  # (T, 3 vertices, 3)
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        normal = np.cross(b - a, c - a)
+        area2 = np.linalg.norm(normal, axis=1)
+        ok = area2 > 1e-12
+        unit = normal[ok] / area2[ok, None]
+        a, b, c = a[ok], b[ok], c[ok]
+        height = np.einsum("ij,ij->i", a, unit)  # the centre (the origin) is -height off each plane
+        p = height[:, None] * unit  # the centre projected onto each plane
+        bary = np.stack([
+            np.einsum("ij,ij->i", np.cross(c - b, p - b), unit),
+            np.einsum("ij,ij->i", np.cross(a - c, p - c), unit),
+            np.einsum("ij,ij->i", np.cross(b - a, p - a), unit),
+        ], axis=1) / area2[ok, None]
+        distance = np.abs(height)
+        hit = (bary >= -1e-9).all(axis=1) & (distance <= g.half_width)  # on an edge: either
+        if not hit.any():
+            return ()
+        best = np.flatnonzero(ok)[np.flatnonzero(hit)[np.argmin(distance[hit])]]
+        vertices = self.anatomy.triangles[best]
+        nearest = np.argsort(np.linalg.norm(local[vertices], axis=1), kind="stable")
+        return tuple(int(v) for v in vertices[nearest])
 
     def _release_grasp(self, kind: str) -> None:
         for v in self.grasped:

@@ -26,6 +26,32 @@ def test_grasp_on_gallbladder_holds_tissue(fresh: SimBackend) -> None:
     assert after[2] - before[2] > 0.003
 
 
+def test_a_bite_between_grid_vertices_holds_the_element_under_the_jaws() -> None:
+    # The jaws close on the sac's material between them, and that material moves with the
+    # element it lies in. Centred inside a triangle near one corner, the jaw volume holds that
+    # corner alone; the grasp still takes all three (builtin seed 30: one held vertex, the sac
+    # folded about it and the pull stalled at 1.2 mm).
+    with create(seed=3) as backend:
+        w = backend.world
+        a = w.anatomy
+        v = a.nu // 2 * a.nv + a.nv - 2
+        triangle = next(t for t in a.triangles if v in t)
+        corners = w.vertex_positions()[triangle]
+        weights = np.where(triangle == v, 0.8, 0.1)
+        centre = weights @ corners
+        g = w.config.grasp
+        local = (w.vertex_positions() - centre) @ DOWN
+        in_jaws = ((np.abs(local[:, 0]) <= g.half_width) & (np.abs(local[:, 1]) <= g.half_gap)
+                   & (np.abs(local[:, 2]) <= g.half_length))
+        assert np.flatnonzero(in_jaws).tolist() == [v], "the set-up must hold one vertex alone"
+        grasp_at(backend, centre)
+        assert set(triangle.tolist()) <= set(backend.ground_truth.grasped_vertices)
+        # and the element goes with the jaws: a 5 mm lift lifts all three
+        before = w.vertex_positions()[triangle]
+        pull(backend, np.array([0.0, 0.0, 1.0]), 0.005)
+        assert (w.vertex_positions()[triangle][:, 2] - before[:, 2] > 0.003).all()
+
+
 def test_grasp_over_bare_liver_grasps_nothing(fresh: SimBackend) -> None:
     a = fresh.world.anatomy
     x, y = a.points[:, 0].min() - 0.015, 0.0  # beyond the fundus, on bare liver
@@ -64,10 +90,13 @@ def test_pull_straightens_boundary(seed: int) -> None:
     assert devs[1] <= 0.85 * dev0
 
 
-@pytest.mark.xfail(strict=True, reason="partial: a 10 mm pull straightens the large bows of "
-                   "seeds 1 and 2 by 54-60%, not the 70% the issue asks for (the bows up to "
-                   "3 mm reach 73-86%); docs/sim.md, 'Partial' explains why")
-@pytest.mark.parametrize("seed", PULL_SEEDS)
+@pytest.mark.parametrize("seed", [
+    2,
+    pytest.param(1, marks=pytest.mark.xfail(
+        strict=True, reason="partial: a 10 mm pull straightens seed 1's 3.6 mm bow by 66 %, "
+        "not the 70 % the issue asks for (seed 2: 71 %; seeds 0-7: 65-86 %); docs/sim.md, "
+        "'Partial' explains why")),
+])
 def test_pull_10mm_reduces_deviation_by_70_percent(seed: int) -> None:
     dev0, devs = _pull_curve(seed, [0.010])
     assert devs[0] <= 0.3 * dev0
