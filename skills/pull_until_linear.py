@@ -40,6 +40,13 @@ deviation of the boundary is below 0.5 mm". Here:
   ``boundary_lost_frames`` consecutive new Scenes, on a stale Scene, and on a step outside the
   workspace (``TargetRefused``).
 
+With ``tear_margin`` set, a grasp lost during the pull is remembered per arm on the blackboard
+(:data:`TEAR_KEY`: how far the pull had gone, if at least ``tear_min_pull``: a bite that slips
+off sooner was a poor one, under little tension), and a later pull with ``tear_margin`` on that arm
+caps itself ``tear_margin`` short of it: the same tissue tears at the same tension, and a
+retry that pulls as far again tears again (twin seed 83: twice at 19-20 mm, where the bow read
+0.63-0.68 mm). At that cap the pull goes back to its best as above.
+
 Each failure says how far it pulled and the deviations it saw.
 """
 
@@ -97,6 +104,19 @@ class PullUntilLinearParams(BaseModel):
                                 description="jaw at or below this with no effort: grasp lost")
     min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+    tear_margin: Length | None = Field(
+        default=None, gt=0,
+        description="where this arm's grasp tore or slipped in a pull that sets tear_margin, "
+                    "later such pulls stop this much short of it (None: nothing remembered)")
+    tear_min_pull: Length = Field(
+        default=0.005, ge=0,
+        description="with tear_margin: a grasp lost before the pull has gone this far slipped "
+                    "off a poor bite, under little tension, and is not remembered")
+
+
+#: Blackboard key: per arm, how far (metres) a pull with ``tear_margin`` had gone when its
+#: grasp tore or slipped.
+TEAR_KEY = "pull_torn_at"
 
 
 class PullUntilLinear(Skill[PullUntilLinearParams]):
@@ -105,11 +125,24 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
     Params = PullUntilLinearParams
     motion = True
     example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm2"}
+    reads: ClassVar[tuple[str, ...]] = (TEAR_KEY,)
+    writes: ClassVar[tuple[str, ...]] = (TEAR_KEY,)
 
     def on_start(self) -> None:
         arm = self.arm(self.params.arm)
         start = arm.measured_cp()
         self._start = start
+        # The same tissue tears at the same tension: a grasp that tore at D mm is pulled to
+        # D - tear_margin next time, where the cap takes it back to its best pull (twin seed 83:
+        # the bow bottomed out at 0.63-0.68 mm at 19-20 mm, and both attempts tore there).
+        self._cap = self.params.max_total
+        self._torn_at: float | None = None
+        if self.params.tear_margin is not None:
+            torn = (self.blackboard.read(TEAR_KEY) or {}).get(self.params.arm)
+            if torn is not None:
+                self._torn_at = float(torn)
+                self._cap = max(min(self._cap, self._torn_at - self.params.tear_margin),
+                                self.params.step)
         self._direction = tool_axis(start.rotation, self.params.along)
         self._pulled = 0.0
         self._goal = start
@@ -136,8 +169,16 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         if stale is not None:
             return self.fail(f"cannot check the grasp: {stale}")
         if grasp_lost(reading, self.params.closed_below, self.params.min_effort):
+            remembered = ""
+            torn = max(float((arm.measured_cp().position - self._start.position)
+                             @ self._direction), 0.0)
+            if self.params.tear_margin is not None and torn >= self.params.tear_min_pull:
+                self.blackboard.write(TEAR_KEY, {**(self.blackboard.read(TEAR_KEY) or {}),
+                                                 self.params.arm: torn})
+                remembered = (f"; torn at {torn * 1e3:.1f} mm, later pulls stop "
+                              f"{self.params.tear_margin * 1e3:.1f} mm short of it")
             return self.fail(f"grasp lost (slipped or torn) after {self._summary()}: "
-                             f"{reading.describe()}")
+                             f"{reading.describe()}{remembered}")
         scene = self.scene
         problem = scene_problem(scene, now, self.params.max_scene_age)
         if problem is not None or scene is None:
@@ -190,7 +231,7 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         else:
             self._past_best = 0
         self._best_after_step.append(self._best[0])
-        at_cap = self._pulled + self.params.step > self.params.max_total + 1e-9
+        at_cap = self._pulled + self.params.step > self._cap + 1e-9
         # At the cap it goes back to its best whatever that was, and fails there if it is not
         # good enough: a failed re-tension left the forceps its whole max_total further on, round
         # after round (twin seed 12: nine re-tensions, 45 mm). Past its best only when that best
@@ -200,10 +241,16 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
         plateau = self._on_plateau()
         if self.params.accept_deviation is not None and (at_cap or past or plateau):
             why = "cap reached" if at_cap else "past its best" if past else "on a plateau"
+            if at_cap and self._cap < self.params.max_total:
+                why += (f" ({self._cap * 1e3:.1f} mm: the grasp tore at "
+                        f"{(self._torn_at or 0.0) * 1e3:.1f} mm before)")
             return self._return_to_best(arm, why)
         if at_cap:
+            capped = ("" if self._cap >= self.params.max_total else
+                      f" (capped at {self._cap * 1e3:.1f} mm: the grasp tore at "
+                      f"{(self._torn_at or 0.0) * 1e3:.1f} mm before)")
             return self.fail(
-                f"max_total {self.params.max_total * 1e3:.1f} mm reached with deviation "
+                f"max_total {self.params.max_total * 1e3:.1f} mm{capped} reached with deviation "
                 f"{deviation * 1e3:.2f} mm ≥ {self.params.max_deviation * 1e3:.2f} mm "
                 f"after {self._summary()}"
             )

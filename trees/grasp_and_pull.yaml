@@ -138,3 +138,6 @@ root:
                   # (twin seed 20 read 0.57-0.60 mm for six steps and tore at 19 mm).
                   plateau_steps: 3
                   plateau_gain: 0.05 mm
+                  # A grasp that tore here is pulled 2 mm less far on the next attempt (twin
+                  # seed 83 tore twice at 19-20 mm): the same tissue tears at the same tension.
+                  tear_margin: 2 mm

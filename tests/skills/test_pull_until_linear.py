@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable
 
 import numpy as np
@@ -279,3 +280,71 @@ def test_plateau_steps_without_accept_deviation_keeps_the_papers_rule() -> None:
                       LiveScenes(tissue(levels_off(0.0006, 1.0)))))
     assert rig.state is RunState.FAILED
     assert end_of(rig)["detail"].startswith("max_total 8.0 mm reached")
+
+
+def test_after_a_tear_the_next_pull_stops_tear_margin_short_of_where_it_tore() -> None:
+    # The same tissue tears at the same tension: the second grasp is pulled 2 mm less far than
+    # the first one tore at, and the cap takes it back to its best (twin seed 83 tore twice at
+    # 19-20 mm on a boundary that read 0.63-0.68 mm there).
+    pull = {**ACCEPT, "max_total": "10 mm", "tear_margin": "2 mm"}
+    leaf = {"skill": "pull_until_linear", "name": "under_test", "params": pull}
+    tree = json.dumps({"name": "t", "version": 1, "root": {"retry": {
+        "name": "attempts", "attempts": 2,
+        "recovery": {"skill": "wait", "name": "regrasp", "params": {"duration": "0.3 s"}},
+        "child": {"timeout": {"duration": "30 s", "child": leaf}}}}})
+    rig = holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+    rig.tick_until(lambda r: START_Z - camera_tip(r, "psm2")[2] >= 0.006, max_ticks=600)
+    rig.arms["psm2"].jaw.holding_tissue = False  # torn
+    rig.tick_until(lambda r: bool(r.named("retry.failed_attempt")), max_ticks=20)
+    torn = end_of(rig)["detail"]
+    assert torn.startswith("grasp lost (slipped or torn)")
+    assert "later pulls stop 2.0 mm short of it" in torn
+    second_start = START_Z - camera_tip(rig, "psm2")[2]
+    rig.arms["psm2"].jaw.holding_tissue = True  # grasped again
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("boundary accepted: cap reached (4.")
+    assert "the grasp tore at 6." in detail
+    deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
+    assert deepest - second_start <= 0.0045  # the second pull went about 4 mm, not 10 mm
+
+
+def test_without_tear_margin_a_tear_is_not_remembered() -> None:
+    leaf = {"skill": "pull_until_linear", "name": "under_test",
+            "params": {**ACCEPT, "max_total": "10 mm"}}
+    tree = json.dumps({"name": "t", "version": 1, "root": {"retry": {
+        "name": "attempts", "attempts": 2,
+        "recovery": {"skill": "wait", "name": "regrasp", "params": {"duration": "0.3 s"}},
+        "child": {"timeout": {"duration": "30 s", "child": leaf}}}}})
+    rig = holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+    rig.tick_until(lambda r: START_Z - camera_tip(r, "psm2")[2] >= 0.006, max_ticks=600)
+    rig.arms["psm2"].jaw.holding_tissue = False
+    rig.tick_until(lambda r: bool(r.named("retry.failed_attempt")), max_ticks=20)
+    second_start = START_Z - camera_tip(rig, "psm2")[2]
+    rig.arms["psm2"].jaw.holding_tissue = True
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert end_of(rig)["detail"].startswith("boundary accepted: cap reached, back at")
+    deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
+    assert deepest - second_start >= 0.0095  # the whole max_total again
+
+
+def test_a_bite_that_slips_off_before_tear_min_pull_is_not_remembered() -> None:
+    pull = {**ACCEPT, "max_total": "10 mm", "tear_margin": "2 mm", "tear_min_pull": "5 mm"}
+    leaf = {"skill": "pull_until_linear", "name": "under_test", "params": pull}
+    tree = json.dumps({"name": "t", "version": 1, "root": {"retry": {
+        "name": "attempts", "attempts": 2,
+        "recovery": {"skill": "wait", "name": "regrasp", "params": {"duration": "0.3 s"}},
+        "child": {"timeout": {"duration": "30 s", "child": leaf}}}}})
+    rig = holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+    rig.tick_until(lambda r: START_Z - camera_tip(r, "psm2")[2] >= 0.002, max_ticks=600)
+    rig.arms["psm2"].jaw.holding_tissue = False  # slips off after 2 mm: a poor bite
+    rig.tick_until(lambda r: bool(r.named("retry.failed_attempt")), max_ticks=20)
+    assert "later pulls stop" not in end_of(rig)["detail"]
+    second_start = START_Z - camera_tip(rig, "psm2")[2]
+    rig.arms["psm2"].jaw.holding_tissue = True
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    deepest = START_Z - min(goal.position[2] for goal in rig.arms["psm2"].servo_goals)
+    assert deepest - second_start >= 0.0095  # its whole max_total
