@@ -113,8 +113,10 @@ root:
                 condition: separated
                 params: {min_points: 5, frames: 3, dissected: {}}
               # Passes that find nothing left to cut end at once; the count bounds the looks
-              # as well as the rounds (seed 46 was seen separated at pass 15 of 15).
-              max_repetitions: 25
+              # as well as the rounds (seed 46 was seen separated at pass 15 of 15; seed 83,
+              # separated in the twin, had 2 of its 3 confirming looks when pass 25 of 25 ended).
+              # The run's max_duration and the energy caps bound the rest.
+              max_repetitions: 40
               child:
                 selector:
                   name: round_or_observe
