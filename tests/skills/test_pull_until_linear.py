@@ -282,17 +282,22 @@ def test_plateau_steps_without_accept_deviation_keeps_the_papers_rule() -> None:
     assert end_of(rig)["detail"].startswith("max_total 8.0 mm reached")
 
 
-def test_after_a_tear_the_next_pull_stops_tear_margin_short_of_where_it_tore() -> None:
-    # The same tissue tears at the same tension: the second grasp is pulled 2 mm less far than
-    # the first one tore at, and the cap takes it back to its best (twin seed 83 tore twice at
-    # 19-20 mm on a boundary that read 0.63-0.68 mm there).
-    pull = {**ACCEPT, "max_total": "10 mm", "tear_margin": "2 mm"}
-    leaf = {"skill": "pull_until_linear", "name": "under_test", "params": pull}
+def retried_pull(params: dict[str, object]) -> Rig:
+    """The pull in a retry of two (a 0.3 s wait between), on a boundary that reads 0.8 mm
+    however far it is pulled, started and holding."""
+    leaf = {"skill": "pull_until_linear", "name": "under_test", "params": params}
     tree = json.dumps({"name": "t", "version": 1, "root": {"retry": {
         "name": "attempts", "attempts": 2,
         "recovery": {"skill": "wait", "name": "regrasp", "params": {"duration": "0.3 s"}},
         "child": {"timeout": {"duration": "30 s", "child": leaf}}}}})
-    rig = holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+    return holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+
+
+def test_after_a_tear_the_next_pull_stops_tear_margin_short_of_where_it_tore() -> None:
+    # The same tissue tears at the same tension: the second grasp is pulled 2 mm less far than
+    # the first one tore at, and the cap takes it back to its best (twin seed 83 tore twice at
+    # 19-20 mm on a boundary that read 0.63-0.68 mm there).
+    rig = retried_pull({**ACCEPT, "max_total": "10 mm", "tear_margin": "2 mm"})
     rig.tick_until(lambda r: START_Z - camera_tip(r, "psm2")[2] >= 0.006, max_ticks=600)
     rig.arms["psm2"].jaw.holding_tissue = False  # torn
     rig.tick_until(lambda r: bool(r.named("retry.failed_attempt")), max_ticks=20)
@@ -311,13 +316,7 @@ def test_after_a_tear_the_next_pull_stops_tear_margin_short_of_where_it_tore() -
 
 
 def test_without_tear_margin_a_tear_is_not_remembered() -> None:
-    leaf = {"skill": "pull_until_linear", "name": "under_test",
-            "params": {**ACCEPT, "max_total": "10 mm"}}
-    tree = json.dumps({"name": "t", "version": 1, "root": {"retry": {
-        "name": "attempts", "attempts": 2,
-        "recovery": {"skill": "wait", "name": "regrasp", "params": {"duration": "0.3 s"}},
-        "child": {"timeout": {"duration": "30 s", "child": leaf}}}}})
-    rig = holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+    rig = retried_pull({**ACCEPT, "max_total": "10 mm"})
     rig.tick_until(lambda r: START_Z - camera_tip(r, "psm2")[2] >= 0.006, max_ticks=600)
     rig.arms["psm2"].jaw.holding_tissue = False
     rig.tick_until(lambda r: bool(r.named("retry.failed_attempt")), max_ticks=20)
@@ -331,13 +330,8 @@ def test_without_tear_margin_a_tear_is_not_remembered() -> None:
 
 
 def test_a_bite_that_slips_off_before_tear_min_pull_is_not_remembered() -> None:
-    pull = {**ACCEPT, "max_total": "10 mm", "tear_margin": "2 mm", "tear_min_pull": "5 mm"}
-    leaf = {"skill": "pull_until_linear", "name": "under_test", "params": pull}
-    tree = json.dumps({"name": "t", "version": 1, "root": {"retry": {
-        "name": "attempts", "attempts": 2,
-        "recovery": {"skill": "wait", "name": "regrasp", "params": {"duration": "0.3 s"}},
-        "child": {"timeout": {"duration": "30 s", "child": leaf}}}}})
-    rig = holding(tree, LiveScenes(tissue(lambda pulled: 0.0008))).start()
+    rig = retried_pull({**ACCEPT, "max_total": "10 mm", "tear_margin": "2 mm",
+                        "tear_min_pull": "5 mm"})
     rig.tick_until(lambda r: START_Z - camera_tip(r, "psm2")[2] >= 0.002, max_ticks=600)
     rig.arms["psm2"].jaw.holding_tissue = False  # slips off after 2 mm: a poor bite
     rig.tick_until(lambda r: bool(r.named("retry.failed_attempt")), max_ticks=20)
