@@ -175,10 +175,18 @@ class Runner:
             self.supervisor.finish(False, self._failure_reason())
 
     def _failure_reason(self) -> str:
-        """The deepest failed node with a reason of its own, for the run-end record."""
+        """The deepest failed node with a reason of its own on the root's failure path, for the
+        run-end record.
+
+        Only a node whose ancestors all failed too caused the root's failure: a node keeps its
+        last status after its parent moved on, so a FAILURE under a ``force_success``, a
+        selector that then succeeded, or an earlier pass is no cause (`make run`'s seed 30 ended
+        on an exhausted repeat, and the record named a re-tension that had failed under a
+        ``force_success`` passes before).
+        """
         for node in self.root.iterate():  # children before their parents
             detail = getattr(node, "end_reason", "")
-            if node.status is Status.FAILURE and detail:
+            if node.status is Status.FAILURE and detail and _ancestors_failed(node):
                 return f"{getattr(node, 'node_id', node.name)}: {detail}"
         return "tree failed"
 
@@ -257,3 +265,12 @@ class Runner:
     def _restore_sigint(previous: Any) -> None:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
+
+
+def _ancestors_failed(node: Behaviour) -> bool:
+    parent = node.parent
+    while parent is not None:
+        if parent.status is not Status.FAILURE:
+            return False
+        parent = parent.parent
+    return True

@@ -95,3 +95,28 @@ def test_an_exception_outside_any_skill_is_a_fault_not_a_crash() -> None:
     assert rig.state is RunState.FAULTED
     assert "perception service died" in rig.supervisor.reason
     assert not rig.energy_unit.is_on
+
+
+def test_the_run_end_reason_names_the_node_that_failed_the_tree_not_a_recovered_failure() -> None:
+    # A node keeps its last status after its parent moves on: the failure under force_success
+    # is deeper than the one that failed the tree, and used to be named as the cause (make
+    # run's seed 30 ended on an exhausted repeat; the record named a forgiven re-tension).
+    rig = Rig.from_yaml("""
+name: t
+version: 1
+root:
+  sequence:
+    name: task
+    children:
+      - force_success:
+          child:
+            sequence:
+              name: deep
+              children:
+                - {skill: scripted, name: forgiven, params: {arm: psm1, outcome: failure}}
+      - {skill: scripted, name: the_cause, params: {arm: psm1, outcome: failure}}
+""")
+    rig.start().tick_until(lambda r: r.state.terminal, max_ticks=50)
+    assert rig.state is RunState.FAILED
+    assert rig.supervisor.reason.startswith("task/the_cause: scripted failure")
+    assert "forgiven" not in rig.supervisor.reason
