@@ -53,7 +53,7 @@ def matrix_to_rotvec(r: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     if angle > math.pi - 1e-6:  # near π the antisymmetric part vanishes; use scipy there
         return np.asarray(Rotation.from_matrix(r).as_rotvec(), dtype=np.float64)
     axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return axis * (angle / (2.0 * math.sin(angle)))
+    return np.asarray(axis * (angle / (2.0 * math.sin(angle))), dtype=np.float64)
 
 
 def _step_towards(
