@@ -143,7 +143,7 @@ class BoundaryParams(BaseModel):
         0.003, gt=0.0, description="chord each side of a contour point for its turning, m"
     )
     end_corner_span: float = Field(
-        0.012,
+        0.020,
         ge=0.0,
         description="a corner ends the interface only if the contour also turns by more than "
         "end_corner_deg between chords this long on each side (clipped to the run), m; a step "
@@ -996,6 +996,15 @@ def _between_end_corners(
     sides and more than 1.5 chords of run beyond it (a run that merely ends on a rounded tip
     has no such peak), and the longest piece
     (in the image) is kept.
+
+    Only a *convex* peak is an end: the outline goes on round the organ there. Where the
+    forceps' pull folds the sac, the attached edge has a notch — a concave turn followed,
+    further on, by a convex one — and both passed the unsigned test (twin seed 30 with the
+    builtin masks: an 8 mm outward step over 12 mm of edge, cut at either turn from Scene to
+    Scene; with the hook hiding the lower half the upper piece won, the hook standing at the
+    lower half's start read 15 mm from "the boundary", and 20 rounds in a row ended there).
+    The span test measures the turning with its sign, so a concave turn within the span
+    offsets the convex one, as a step turns and turns back.
     """
     if kept.size < 5 or params.end_corner_deg >= 180.0:
         return kept
@@ -1009,7 +1018,11 @@ def _between_end_corners(
     a, b = p - back, ahead - p
     norm = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
     cosine = np.einsum("ij,ij->i", a, b) / np.maximum(norm, 1e-12)
+    # Signed: positive where the path turns the way the contour goes round the organ (convex).
+    orientation = math.copysign(1.0, _signed_area(contour))
+    convex = orientation * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) > 0.0
     turning = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    turning = np.where(convex, turning, -turning)
     # A corner cuts off a run past the end only when there is more than a chord beyond it:
     # a run ending on a rounded tip turns sharply within its last chord, and keeps it.
     margin = 1.5 * chord
@@ -1030,7 +1043,7 @@ def _between_end_corners(
         # barely turns.
         span = params.end_corner_span / metres_per_px
         apexes = [i for i in apexes
-                  if _turning_deg(p, s, i, span) > params.end_corner_deg]
+                  if _turning_deg(p, s, i, span, orientation) > params.end_corner_deg]
         if not apexes:
             return kept
     cuts = [0, *apexes, kept.size - 1]
@@ -1038,16 +1051,20 @@ def _between_end_corners(
     return kept[a0 : b0 + 1]
 
 
-def _turning_deg(p: FloatArray, s: FloatArray, i: int, chord: float) -> float:
+def _turning_deg(p: FloatArray, s: FloatArray, i: int, chord: float,
+                 orientation: float) -> float:
     """The turning of the path ``p`` (arc length ``s``) at point ``i``, in degrees, between the
-    chords to the points ``chord`` before and after it along the path, clipped to its ends."""
+    chords to the points ``chord`` before and after it along the path, clipped to its ends;
+    negative where it turns against ``orientation``, the sign of the contour's area
+    (:func:`_signed_area`): there the outline is concave."""
     back = np.array([np.interp(s[i] - chord, s, p[:, 0]), np.interp(s[i] - chord, s, p[:, 1])])
     ahead = np.array([np.interp(s[i] + chord, s, p[:, 0]), np.interp(s[i] + chord, s, p[:, 1])])
     a, b = p[i] - back, ahead - p[i]
     norm = float(np.linalg.norm(a) * np.linalg.norm(b))
     if norm <= 0.0:
         return 0.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b) / norm))))
+    degrees = math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b) / norm))))
+    return degrees if orientation * float(a[0] * b[1] - a[1] * b[0]) > 0.0 else -degrees
 
 
 def _merge_occluded_pieces(

@@ -466,6 +466,49 @@ def test_a_step_in_the_attached_edge_is_not_an_end_of_the_interface() -> None:
     assert v.max() > cv + 100, "the lower piece, to its end"
 
 
+def _notched_interface() -> tuple[SyntheticScene, np.ndarray, np.ndarray, int]:
+    """A straight interface whose lower half steps 8 mm out onto the liver along a 45° ramp:
+    a concave turn, then 11 mm further a convex one, as twin seed 30's edge did under the
+    builtin masks where the forceps' pull folded the sac."""
+    scene = make_scene(shape="d", angle_deg=90.0, semi_axes=(160.0, 50.0))
+    cu, cv = (int(x) for x in np.round(scene.centre_px))
+    step_px = round(FOCAL * 0.008 / 0.1)  # 8 mm at the 100 mm working distance
+    band = np.zeros_like(scene.gallbladder)
+    # From 30 px above the centre to the organ's end: the stepped edge runs 24 mm on to it,
+    # longer than the 20 mm span (which is clipped to the run, and would see the end's turn).
+    for v in range(cv - 30, cv + 161):
+        band[v, cu - min(step_px, v - cv + 30):cu] = True
+    gallbladder, liver = scene.gallbladder | band, scene.liver & ~band
+    return scene, gallbladder, liver, step_px
+
+
+def test_a_notch_in_the_attached_edge_is_not_an_end_of_the_interface() -> None:
+    """Only a convex turn can end the interface, and a concave one within the span offsets
+    it: the notch's two turns leave the interface whole."""
+    scene, gallbladder, liver, step_px = _notched_interface()
+    cu, cv = scene.centre_px
+    result = extract_boundary(gallbladder, liver, None, scene.cloud)
+    assert result.ok, result.error
+    u, v = result.boundary_pixels[:, 0], result.boundary_pixels[:, 1]
+    assert v.min() < cv - 100, "the upper piece, from its end"
+    assert v.max() > cv + 100, "the lower piece, to its end"
+    lower = v > cv - 30 + step_px + 10
+    assert np.all(np.abs(u[lower] - (cu - step_px)) <= 2), "the lower piece is the stepped edge"
+
+
+def test_over_the_shorter_span_of_before_the_notch_cuts_the_interface_in_two() -> None:
+    """The 12 mm span (before 2026-12-22) does not reach back past the 11 mm ramp: the convex
+    turn at its foot read 45 degrees, an end."""
+    scene, gallbladder, liver, step_px = _notched_interface()
+    cv = scene.centre_px[1]
+    result = extract_boundary(gallbladder, liver, None, scene.cloud,
+                              BoundaryParams(end_corner_span=0.012))
+    assert result.ok, result.error
+    v = result.boundary_pixels[:, 1]
+    assert v.min() < cv - 100, "the upper piece and the ramp"
+    assert v.max() < cv - 30 + step_px + 10, "not the stepped edge below it"
+
+
 def test_without_the_span_test_a_step_cuts_the_interface_in_two() -> None:
     """The rule the span test refines: a corner over 3 mm chords alone cuts at the step."""
     scene, gallbladder, liver, _ = _stepped_interface()
