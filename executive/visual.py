@@ -88,6 +88,15 @@ DEFAULT_MAX_SPREAD = 0.001
 DEFAULT_PRIOR_GATE = 0.002
 
 
+#: How far a lone keypoint's bias sample may lie from the sample of a confirmed track-only
+#: keypoint (metres). A track-only keypoint is measured off its site (the twin's StartHook on
+#: the clevis, 2.6-2.9 mm nearer the camera), so it cannot measure the bias, but it still
+#: *witnesses* where the tool is: a lone sample further than its known error plus
+#: ``max_spread`` from it is a misread, not the tool (builtin seed 30: a RightScrewTop lifted
+#: 7.5 mm behind the tool, beside a StartHook where the kinematics put it).
+DEFAULT_WITNESS_GATE = 0.004
+
+
 def consensus_residual(samples: list[FloatArray], max_spread: float) -> FloatArray | None:
     """The mean of the bias samples within ``max_spread`` of their (per-axis) median.
 
@@ -142,6 +151,8 @@ class VisualCorrection:
             give no bias sample.
         prior_gate: when the keypoints disagree (no consensus) and the bias has converged, the
             samples within this distance of it decide, metres.
+        witness_gate: a lone sample further than this from a confirmed track-only keypoint's
+            sample is not believed (it becomes suspect), metres.
 
     A keypoint whose sample lay further than ``max_spread`` from a Scene's consensus is
     *suspect*: it gives no sample until a consensus finds it agreeing again or its track is
@@ -150,6 +161,13 @@ class VisualCorrection:
     seconds, outvoted beside the TipHook, and when the TipHook coasted the screw alone put the
     hook 8.4 mm from its kinematics and the vision/kinematics monitor faulted the run. A true
     shift of the kinematics moves every keypoint alike, so they agree and are measured.
+
+    A track-only keypoint gives no sample but *witnesses* a lone one: when a single keypoint
+    is left to measure and it lies more than ``witness_gate`` from a confirmed track-only
+    keypoint, it is suspect and the Scene measures nothing (builtin seed 30: a RightScrewTop
+    lifted 7.5 mm behind the tool was confirmed as a new track beside the StartHook, the only
+    other keypoint seen, and alone put the hook 9.3 mm from its kinematics: the monitor
+    faulted the run mid-round). A true shift moves the witness alike, and is measured.
     """
 
     def __init__(
@@ -165,6 +183,7 @@ class VisualCorrection:
         max_spread: float = DEFAULT_MAX_SPREAD,
         track_only: Collection[str] = (),
         prior_gate: float = DEFAULT_PRIOR_GATE,
+        witness_gate: float = DEFAULT_WITNESS_GATE,
     ) -> None:
         self.driver = driver
         self.instrument = instrument
@@ -179,6 +198,7 @@ class VisualCorrection:
         self.max_spread = float(max_spread)
         self.track_only = frozenset(track_only)
         self.prior_gate = float(prior_gate)
+        self.witness_gate = float(witness_gate)
         #: keypoints last seen disagreeing with a consensus (see the class docstring)
         self.suspect: set[str] = set()
         self.estimator = KinematicBiasEstimator(params)
@@ -223,6 +243,7 @@ class VisualCorrection:
             if track is None or track.state in (TrackState.LOST, TrackState.TENTATIVE):
                 self.suspect.discard(name)  # a new track: a new measurement
         samples: dict[str, FloatArray] = {}
+        witnesses: list[FloatArray] = []
         anchor = self.anchor or "anchor"
         if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
             kinematic = self._point_at(scene.stamp, self.anchor_offset)
@@ -230,11 +251,20 @@ class VisualCorrection:
                 samples[anchor] = np.asarray(estimate.tip, dtype=np.float64) - kinematic
         for name, offset in self.keypoint_offsets.items():
             track = estimate.tracks.get(name)
-            if name in self.track_only or track is None or track.state is not TrackState.CONFIRMED:
+            if track is None or track.state is not TrackState.CONFIRMED:
                 continue
             kinematic = self._point_at(scene.stamp, offset)
             if kinematic is not None and np.all(np.isfinite(track.position)):
-                samples[name] = np.asarray(track.position, dtype=np.float64) - kinematic
+                sample = np.asarray(track.position, dtype=np.float64) - kinematic
+                if name in self.track_only:
+                    witnesses.append(sample)
+                else:
+                    samples[name] = sample
+        lone = [name for name in samples if name not in self.suspect]
+        if len(lone) == 1 and any(np.linalg.norm(samples[lone[0]] - witness) > self.witness_gate
+                                  for witness in witnesses):
+            self.suspect.add(lone[0])
+            return None
         trusted = [sample for name, sample in samples.items() if name not in self.suspect]
         residual = consensus_residual(trusted, self.max_spread)
         prior = self.estimator.estimate

@@ -249,3 +249,57 @@ def test_a_true_shift_of_the_kinematics_still_reaches_the_monitor() -> None:
     assert c.last_residual is not None
     assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
     assert c.suspect == set()
+
+
+#: builtin seed 30: a RightScrewTop lifted behind the tool (the window on the learned mask's edge
+#: mixed the screw with the tissue behind it); the StartHook read on the clevis, as always.
+SCREW_BEHIND = np.array([0.0014, -0.0015, 0.0075])
+ON_THE_CLEVIS = np.array([0.0, 0.0, -0.0028])
+
+
+def witnessed() -> tuple[VisualCorrection, StubDriver]:
+    driver = StubDriver()
+    c = VisualCorrection(driver, "pch", PCH["CentralScrew"],  # type: ignore[arg-type]
+                         keypoint_offsets=PCH, track_only=DEFAULT_TRACK_ONLY["pch"])
+    for i in range(30):
+        driver.stamp = 0.1 * i
+        c.update(scene(0.1 * i, {"CentralScrew": TrackState.CONFIRMED,
+                                 "TipHook": TrackState.CONFIRMED}))
+    assert c.state.converged
+    return c, driver
+
+
+def test_a_lone_keypoint_far_from_a_track_only_witness_measures_nothing() -> None:
+    c, driver = witnessed()
+    seen = {"StartHook": TrackState.CONFIRMED, "RightScrewTop": TrackState.CONFIRMED}
+    misread = {"StartHook": ON_THE_CLEVIS, "RightScrewTop": SCREW_BEHIND}
+    for stamp in (3.0, 3.1, 3.2):
+        driver.stamp = stamp
+        c.update(scene(stamp, seen, misread=misread))
+    assert c.last_residual_stamp == pytest.approx(2.9), "nothing measured since the screw"
+    assert c.suspect == {"RightScrewTop"}
+    assert c.state.bias is not None
+    assert np.allclose(c.state.bias, BIAS, atol=1e-6)
+
+
+def test_a_lone_keypoint_within_the_witness_gate_measures_the_bias() -> None:
+    c, driver = witnessed()
+    seen = {"StartHook": TrackState.CONFIRMED, "RightScrewTop": TrackState.CONFIRMED}
+    driver.stamp = 3.0
+    c.update(scene(3.0, seen, misread={"StartHook": ON_THE_CLEVIS}))
+    assert c.last_residual_stamp == 3.0
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS, atol=1e-9)
+    assert c.suspect == set()
+
+
+def test_a_true_shift_moves_the_witness_too_and_reaches_the_monitor() -> None:
+    c, driver = witnessed()
+    shift = np.array([0.009, 0.0, 0.0])
+    seen = {"StartHook": TrackState.CONFIRMED, "RightScrewTop": TrackState.CONFIRMED}
+    driver.stamp = 3.0
+    c.update(scene(3.0, seen, misread={"StartHook": ON_THE_CLEVIS + shift,
+                                       "RightScrewTop": shift}))
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
+    assert c.suspect == set()
