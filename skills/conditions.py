@@ -11,7 +11,8 @@ guards on every tick, returning the values it decided on so a trip in the audit 
   instruments; with ``dissected``, by the dissection map instead (:mod:`skills.dissection_map`):
   fewer than ``min_points`` boundary points that may still be attached, and every point of the
   attached map that energy has not been over bare (no gallbladder, no instrument there); never
-  while the gallbladder runs out of the image (what lies beyond may be attached); or,
+  while the gallbladder runs out of the image (what lies beyond may be attached), unless the
+  map was made with both ends of the interface in view; or,
   with ``traction_key``, the last traction check (:mod:`skills.traction_check`) found the edge
   free.
 * ``attached_boundary(min_points, dissected)`` — the fresh Scene shows at least ``min_points``
@@ -48,6 +49,7 @@ from skills.dissection_map import (
     AttachedEvidence,
     BareWatch,
     DissectedParams,
+    DissectionMap,
     dissection_of,
     look_up,
     remaining_mask,
@@ -160,6 +162,7 @@ class Separated(Condition[SeparatedParams]):
         points = int(finite_points(scene.boundary_points).shape[0])
         hidden = float(scene.quality.occluded_contour_fraction)
         evidence: AttachedEvidence | None = None
+        dissection: DissectionMap | None = None
         if self.params.dissected is not None:
             dissection = dissection_of(runtime)
             view = (None if dissection is None
@@ -189,8 +192,13 @@ class Separated(Condition[SeparatedParams]):
             gone = points < self.params.min_points and hidden <= self.params.max_occluded
         # What lies beyond the image's edge cannot be seen bare (twin seed 65: the neck's
         # attachment lay below the image, outside the map, and the run was called separated).
+        # Unless the map was made with both ends of the interface inside the image: then every
+        # attachment was mapped, and what reaches the image's edge now is organ that moved or
+        # was never attached (oracle seeds 87 and 90, builtin 87: every attachment cut, the
+        # freed sac at the image's edge, 40 passes and never called separated).
         cut_off = gallbladder_cut_off(scene)
-        gone = gone and cut_off == 0
+        excused = evidence is not None and dissection is not None and dissection.interface_in_view
+        gone = gone and (cut_off == 0 or excused)
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
             self._count = self._count + 1 if gone else 0
@@ -203,7 +211,7 @@ class Separated(Condition[SeparatedParams]):
                           boundary_in_place=evidence.in_place)
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
-        if cut_off:
+        if cut_off and not excused:
             return ConditionResult(
                 False, f"the gallbladder runs out of the image ({cut_off} px at its edge): "
                 "what lies beyond may still be attached", values)

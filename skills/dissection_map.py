@@ -75,10 +75,18 @@ def thin(points: npt.ArrayLike, spacing: float = SPACING) -> FloatArray:
 
 @dataclass(frozen=True)
 class DissectionMap:
-    """Where the boundary was attached and where energy went, camera frame, metres."""
+    """Where the boundary was attached and where energy went, camera frame, metres.
+
+    ``interface_in_view``: in every Scene of at least one mapping both ends of the boundary lay
+    inside the image, so the whole interface, and every attachment, was in view when it was
+    mapped. Then a gallbladder that runs out of the image later has moved there (freed, or
+    pulled) and holds nothing unmapped beyond it; otherwise what lies beyond may be attached
+    (``False``, the default, keeps that caution).
+    """
 
     attached: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     cut: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    interface_in_view: bool = False
 
     def __post_init__(self) -> None:
         for name in ("attached", "cut"):
@@ -91,15 +99,20 @@ class DissectionMap:
         """Whether the attached boundary was mapped: without it the map is no evidence."""
         return bool(self.attached.shape[0] > 0)
 
-    def with_attached(self, points: npt.ArrayLike) -> DissectionMap:
-        return DissectionMap(np.vstack([self.attached, _points(points)]), self.cut)
+    def with_attached(self, points: npt.ArrayLike, *, interface_in_view: bool = False
+                      ) -> DissectionMap:
+        """Points added to the attached map; ``interface_in_view``: this mapping saw both ends
+        of the interface in every Scene (a map keeps it once one mapping did)."""
+        return DissectionMap(np.vstack([self.attached, _points(points)]), self.cut,
+                             self.interface_in_view or interface_in_view)
 
     def with_cut(self, points: npt.ArrayLike) -> DissectionMap:
-        return DissectionMap(self.attached, np.vstack([self.cut, _points(points)]))
+        return DissectionMap(self.attached, np.vstack([self.cut, _points(points)]),
+                             self.interface_in_view)
 
     def __repr__(self) -> str:  # the audit log keeps 200 characters of a blackboard write
         return (f"DissectionMap(attached={self.attached.shape[0]} points, "
-                f"cut={self.cut.shape[0]} points)")
+                f"cut={self.cut.shape[0]} points, interface_in_view={self.interface_in_view})")
 
 
 class DissectedParams(BaseModel):
@@ -158,6 +171,15 @@ def remaining(boundary: npt.ArrayLike, dissection: DissectionMap | None,
     return np.asarray(points[remaining_mask(points, dissection, params)], dtype=np.float64)
 
 
+def uncut_mask(dissection: DissectionMap, params: DissectedParams) -> BoolArray:
+    """For each point of the attached map, whether energy has not been over it (further than
+    ``cut_radius`` from every point of the trace)."""
+    if not dissection.cut.shape[0]:
+        return np.ones(dissection.attached.shape[0], dtype=bool)
+    return np.asarray(min_distances(dissection.attached, dissection.cut) > params.cut_radius,
+                      dtype=bool)
+
+
 @dataclass(frozen=True)
 class MapView:
     """What one Scene shows where each point of the attached map projects."""
@@ -179,8 +201,7 @@ def look_up(scene: Scene, dissection: DissectionMap, params: DissectedParams) ->
         return None
     points = dissection.attached
     n = points.shape[0]
-    uncut = (min_distances(points, dissection.cut) > params.cut_radius
-             if dissection.cut.shape[0] else np.ones(n, dtype=bool))
+    uncut = uncut_mask(dissection, params)
     remaining_points = int(remaining_mask(scene.boundary_points, dissection, params).sum())
     boundary = _points(scene.boundary_points)
     in_place = int((min_distances(boundary, points) <= params.near).sum())

@@ -25,7 +25,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from executive.skill import Skill
 from executive.tree.units import Duration
 from skills.dissection_map import DISSECTION_KEY, DissectionMap
-from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, SceneCounter, finite_points, scene_problem
+from skills.scene_checks import (
+    DEFAULT_MAX_SCENE_AGE,
+    SceneCounter,
+    boundary_ends_from_edge,
+    finite_points,
+    scene_problem,
+)
 
 
 class MapBoundaryParams(BaseModel):
@@ -34,6 +40,10 @@ class MapBoundaryParams(BaseModel):
     frames: int = Field(default=5, ge=1, le=100, description="new Scenes pooled")
     min_points: int = Field(default=5, ge=1, description="finite boundary points a Scene needs")
     extend: bool = Field(default=True, description="add to the map on the blackboard, if any")
+    edge_margin: int = Field(
+        default=10, ge=0,
+        description="the interface counts as in view when both ends of every pooled Scene's "
+                    "boundary lie at least this many pixels inside the image")
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
 
@@ -48,6 +58,8 @@ class MapBoundary(Skill[MapBoundaryParams]):
     def on_start(self) -> None:
         self._scenes = SceneCounter()
         self._pooled: list[np.ndarray] = []
+        # the pooled Scenes' boundary ends nearest the image's edge, px (None: cannot tell)
+        self._ends_from_edge: float | None = float("inf")
         self._reason = "no Scene seen yet"
 
     def on_tick(self) -> Status:
@@ -64,12 +76,21 @@ class MapBoundary(Skill[MapBoundaryParams]):
                             f"{self.params.min_points}")
             return Status.RUNNING
         self._pooled.append(points)
+        ends = boundary_ends_from_edge(scene)
+        self._ends_from_edge = (None if ends is None or self._ends_from_edge is None
+                                else min(self._ends_from_edge, ends))
         if len(self._pooled) < self.params.frames:
             self._reason = f"{len(self._pooled)} of {self.params.frames} Scenes pooled"
             return Status.RUNNING
         previous = self.blackboard.read(DISSECTION_KEY) if self.params.extend else None
         base = previous if isinstance(previous, DissectionMap) else DissectionMap()
-        updated = base.with_attached(np.vstack(self._pooled))
+        # A Scene that cannot say (no mask or projection) does not show the interface whole.
+        ends = self._ends_from_edge
+        whole = ends is not None and ends >= self.params.edge_margin
+        updated = base.with_attached(np.vstack(self._pooled), interface_in_view=whole)
         self.blackboard.write(DISSECTION_KEY, updated)
+        view = ("the interface's ends unknown" if ends is None
+                else f"the interface's ends {ends:.0f} px inside the image")
         return self.succeed(f"mapped {updated.attached.shape[0]} attached boundary points "
-                            f"({base.attached.shape[0]} before) from {len(self._pooled)} Scenes")
+                            f"({base.attached.shape[0]} before) from {len(self._pooled)} Scenes, "
+                            f"{view}")

@@ -35,7 +35,7 @@ def finite_points(points: np.ndarray) -> np.ndarray:
     """The rows of ``points`` that are finite (a NaN cloud makes NaN boundary points)."""
     if points.size == 0:
         return points
-    return points[np.all(np.isfinite(points), axis=1)]
+    return np.asarray(points[np.all(np.isfinite(points), axis=1)])
 
 
 def instrument_of(handle: Any) -> str:
@@ -111,6 +111,27 @@ def gallbladder_cut_off(scene: Scene, border_px: int = 2) -> int:
     k = border_px
     inner = mask[k:-k, k:-k]
     return int(np.count_nonzero(mask)) - int(np.count_nonzero(inner))
+
+
+def boundary_ends_from_edge(scene: Scene) -> float | None:
+    """Pixels from the nearer end of the Scene's boundary to the image's edge (the masks'
+    grid), 0 for an end beyond it; ``None`` when the Scene cannot say (no boundary, projection
+    or gallbladder mask).
+
+    An interface that runs on beyond the image ends at its edge; one whose ends both lie well
+    inside it was seen whole, wherever else the organ reaches the edge.
+    """
+    mask = scene.masks.get("gallbladder")
+    points = finite_points(np.asarray(scene.boundary_points, dtype=np.float64).reshape(-1, 3))
+    if mask is None or mask.ndim != 2 or points.shape[0] == 0:
+        return None
+    uv = scene.project(points[[0, -1]])
+    if uv is None or not np.all(np.isfinite(uv)):
+        return None
+    height, width = mask.shape
+    u, v = uv[:, 0], uv[:, 1]
+    inside = np.minimum(np.minimum(u, width - 1 - u), np.minimum(v, height - 1 - v))
+    return max(0.0, float(np.min(inside)))  # an end beyond the image is at its edge
 
 
 class SceneCounter:

@@ -174,7 +174,8 @@ def test_scene_projection_is_the_pinhole() -> None:
 
 def test_the_map_prints_its_size_not_its_points() -> None:
     n = thin(ATTACHED).shape[0]
-    assert repr(DissectionMap(ATTACHED)) == f"DissectionMap(attached={n} points, cut=0 points)"
+    assert repr(DissectionMap(ATTACHED)) == (f"DissectionMap(attached={n} points, cut=0 points, "
+                                             "interface_in_view=False)")
 
 
 def _blob_at(x: float, width_px: int = 1) -> np.ndarray:

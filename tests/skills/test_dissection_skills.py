@@ -82,6 +82,39 @@ def test_map_boundary_extends_a_map_and_keeps_its_trace() -> None:
     assert dissection.cut.shape[0] == 3
 
 
+def test_map_boundary_records_whether_the_interface_was_in_view() -> None:
+    def running_off(t: float, rig: Rig | None) -> Scene:
+        """The boundary runs on to the image's bottom edge (twin seed 65's neck)."""
+        scene = Tissue()(t, rig)
+        edge = np.vstack([scene.boundary_points, [[0.04, 0.0425, 0.1]]])  # v = 511 px
+        return dataclasses.replace(scene, boundary_points=edge)
+
+    def organ_at_the_edge(t: float, rig: Rig | None) -> Scene:
+        """The sac reaches the image's edge away from the interface (the fundus)."""
+        scene = Tissue()(t, rig)
+        mask = np.array(scene.masks["gallbladder"])
+        mask[-1, 300:340] = True
+        return dataclasses.replace(scene, masks={"gallbladder": mask})
+
+    in_view = run(rig_with(one_skill_tree("map_boundary", {"frames": 2}), LiveScenes(Tissue())))
+    assert on_board(in_view).interface_in_view
+    assert "px inside the image" in end_of(in_view)["detail"]
+    assert on_board(run(rig_with(one_skill_tree("map_boundary", {"frames": 2}),
+                                 LiveScenes(organ_at_the_edge)))).interface_in_view
+    off = run(rig_with(one_skill_tree("map_boundary", {"frames": 2}), LiveScenes(running_off)))
+    assert not on_board(off).interface_in_view
+    assert "the interface's ends 0 px inside the image" in end_of(off)["detail"]
+    unknown = run(rig_with(one_skill_tree("map_boundary", {"frames": 2}),
+                           LiveScenes(boundary_here)))  # no mask, no projection: cannot tell
+    assert not on_board(unknown).interface_in_view
+    assert "ends unknown" in end_of(unknown)["detail"]
+    # once one mapping saw it whole, the map keeps it (the attachments were all in view)
+    extended = with_map(rig_with(one_skill_tree("map_boundary", {"frames": 2}),
+                                 LiveScenes(running_off)),
+                        DissectionMap(BOUNDARY, interface_in_view=True))
+    assert on_board(run(extended)).interface_in_view
+
+
 def test_map_boundary_waits_for_fresh_scenes_with_a_boundary() -> None:
     rig = run(rig_with(one_skill_tree("map_boundary", {"frames": 2}, timeout="1 s"),
                        LiveScenes(stale(1.0))))
@@ -314,3 +347,27 @@ def test_a_gallbladder_that_runs_out_of_the_image_is_not_called_separated() -> N
     in_view = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:16]))
     again = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
     assert again.check(in_view.runtime).ok
+
+
+def test_a_gallbladder_mapped_with_its_interface_in_view_may_run_out_of_the_image() -> None:
+    """Oracle seeds 87 and 90, builtin 87: every attachment cut, the freed sac held by the
+    forceps at the image's edge, 40 passes and never called separated. Mapped with both ends of
+    the interface in view, every attachment is in the map; the organ has moved off since."""
+    tissue = Tissue()
+    tissue.freed = True
+    base = tissue.__call__
+
+    def cut_off(t: float, rig: Rig | None) -> Scene:
+        scene = base(t, rig)
+        mask = np.array(scene.masks["gallbladder"])
+        mask[-1, 300:340] = True
+        return dataclasses.replace(scene, masks={"gallbladder": mask})
+
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0}),
+                            LiveScenes(cut_off)),
+                   DissectionMap(BOUNDARY, cut=BOUNDARY[:16], interface_in_view=True))
+    rig.runtime.refresh_scene()
+    separated = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
+    result = separated.check(rig.runtime)
+    assert result.ok, result.reason
+    assert result.values["gallbladder_at_image_edge_px"] == 40
