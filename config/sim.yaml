@@ -90,6 +90,7 @@ camera:
   labels: true
   keypoints: true
   keypoint_depth_tolerance: "3 mm"
+  keypoint_cover_tolerance: "0.5 mm"
 physics:
   timestep: "2 ms"
   control_period: "4 ms"

@@ -106,7 +106,7 @@ class SimStereoCamera:
             )
             self._render(self._rgb_right, None)
             right = np.flipud(self._rgb_right).copy()
-            kps = self._keypoints(depth_m) if keypoints else None
+            kps = self._keypoints(depth_m, label_map) if keypoints else None
             stamp = self._world.time
         self._sequence += 1
         return StereoFrame(
@@ -232,8 +232,21 @@ class SimStereoCamera:
         segid = np.clip(segid, 0, n + 1)
         return np.asarray(lut[segid], dtype=np.uint8)
 
-    def _keypoints(self, depth: FloatArray | None) -> dict[str, FloatArray]:
+    def _keypoints(self, depth: FloatArray | None,
+                   labels: npt.NDArray[np.uint8] | None = None) -> dict[str, FloatArray]:
+        """Each instrument's keypoints projected, NaN where the image does not show them.
+
+        A site lies inside its tool's geometry (a screw's centre, the shaft's axis), so the
+        surface its pixel shows may be ``keypoint_depth_tolerance`` nearer and the site still
+        in view — when that surface is the tool's own (``labels``). Anything else in front of
+        the site by more than ``keypoint_cover_tolerance`` covers it: the hook's keypoints
+        sink into the tissue it cuts, and a detector cannot see them there (twin oracle seed
+        85, 2026-12-22: CentralHook 1.1 mm under the gallbladder's surface was reported, lifted
+        onto the shaft beside it, 31 mm off, and the vision/kinematics monitor stopped the run).
+        Without labels the own-tool tolerance applies to every surface (the old rule).
+        """
         tol = self._cfg.keypoint_depth_tolerance
+        cover = self._cfg.keypoint_cover_tolerance
         out = {}
         for name, pts in self.keypoints_3d().items():
             uv = self.project(pts)
@@ -241,11 +254,13 @@ class SimStereoCamera:
             visible &= (uv[:, 0] >= 0) & (uv[:, 0] <= self.width - 1)
             visible &= (uv[:, 1] >= 0) & (uv[:, 1] <= self.height - 1)
             if depth is not None:
+                own_label = LABELS[name]
                 for i in np.flatnonzero(visible):
                     u, v = round(uv[i, 0]), round(uv[i, 1])
                     z = depth[v, u]
+                    own = labels is None or labels[v, u] == own_label
                     # Occluded when something nearer covers the pixel (NaN depth: nothing).
-                    if np.isfinite(z) and pts[i, 2] > z + tol:
+                    if np.isfinite(z) and pts[i, 2] > z + (tol if own else cover):
                         visible[i] = False
             uv[~visible] = np.nan
             out[name] = uv

@@ -169,6 +169,8 @@ class CameraConfig(_Model):
     keypoints: bool = True
     #: tolerance for a keypoint counted as visible against the rendered depth
     keypoint_depth_tolerance: Length = 0.003
+    #: how far behind a surface that is not its own tool a keypoint still counts as visible
+    keypoint_cover_tolerance: Length = 0.0005
 
 
 class PhysicsConfig(_Model):

@@ -122,3 +122,29 @@ def test_stereo_disparity_matches_baseline(scene: SimBackend) -> None:
     assert u_left - u_right == np.float64(f * cal.baseline / p[2]).round(9) or np.isclose(
         u_left - u_right, f * cal.baseline / p[2]
     )
+
+
+def test_a_keypoint_under_a_surface_other_than_its_own_tool_is_not_reported(
+        scene: SimBackend) -> None:
+    """Twin oracle seed 85: the hook's CentralHook, 1.1 mm under the tissue it was cutting,
+    was reported, lifted onto the shaft beside it 31 mm off, and the vision/kinematics monitor
+    stopped the run. A site lies inside its own tool's geometry (up to 3 mm behind the surface
+    its pixel shows); behind anything else by more than 0.5 mm it is covered."""
+    camera = scene.camera
+    site = camera.keypoints_3d()["pch"][KEYPOINTS[Instrument.PCH].index("CentralHook")]
+    u, v = np.round(camera.project(site[None])[0]).astype(int)
+    k = KEYPOINTS[Instrument.PCH].index("CentralHook")
+
+    def reported(surface_in_front: float, label: str | None) -> bool:
+        depth = np.full((camera.height, camera.width), np.nan)
+        depth[v, u] = site[2] - surface_in_front
+        labels = None
+        if label is not None:
+            labels = np.full((camera.height, camera.width), LABELS[label], dtype=np.uint8)
+        return bool(np.isfinite(camera._keypoints(depth, labels)["pch"][k]).all())
+
+    assert not reported(0.001, "gallbladder")  # sunk 1 mm into the tissue
+    assert reported(0.001, "pch")  # its own hook's surface, 1 mm in front of the site
+    assert not reported(0.004, "pch")  # beyond the own-tool tolerance
+    assert reported(0.0003, "gallbladder")  # touching it, within the cover tolerance
+    assert reported(0.001, None)  # without labels: the own-tool tolerance, as before
