@@ -199,18 +199,44 @@ root:
                     - sequence:
                         name: back_off_for_next_round
                         children:
-                          # As far as the workspace allows: pass after pass the back-offs add up,
-                          # and on `make run`'s seed 30 (40 passes) the 29th was refused at the
-                          # envelope's edge, which failed the pass and the run. A refused
-                          # retract moves nothing, and there the hook is far off the tissue.
+                          # Only while the hook is within 30 mm of the boundary: a pass that
+                          # found nothing to cut and is not seen separated comes here too, and
+                          # pass after pass the back-offs added up (builtin seed 30: 23 such
+                          # passes lifted the hook 69 mm towards the camera, where its keypoints
+                          # were misread and the vision/kinematics monitor faulted the run;
+                          # `make run` with 40 passes reached the envelope's edge). Not less:
+                          # the back-offs are what moves the hook off mapped points it hides
+                          # (with 10 mm, oracle seeds 85-86: the last 25 passes saw one view in
+                          # 9 s, 5-391 map points never seen clear).
+                          - selector:
+                              name: hook_clear_or_back_off
+                              children:
+                                - invert:
+                                    child:
+                                      condition: tip_near_boundary
+                                      name: hook_near_boundary
+                                      params: {arm: psm1, max_distance: 30 mm}
+                                # As far as the workspace allows: a refused retract moves nothing.
+                                - force_success:
+                                    child:
+                                      timeout:
+                                        duration: 10 s
+                                        child:
+                                          skill: retract
+                                          name: back_off_hook
+                                          params: {arm: psm1, distance: 3 mm, along: "-z", speed: 5 mm/s}
+                          # Then move the hook's shaft off what is left to cut: a shaft that
+                          # lies along the interface hides it whatever the back-off (oracle
+                          # seed 90: the last five attachments under it, no boundary in view,
+                          # no round could start, 36 passes on one view in 10 s).
                           - force_success:
                               child:
                                 timeout:
                                   duration: 10 s
                                   child:
-                                    skill: retract
-                                    name: back_off_hook
-                                    params: {arm: psm1, distance: 3 mm, along: "-z", speed: 5 mm/s}
+                                    skill: clear_view
+                                    name: hook_off_the_map
+                                    params: {arm: psm1, forceps_arm: psm2, speed: 10 mm/s}
                           - timeout:
                               duration: 3 s
                               child:

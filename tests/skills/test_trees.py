@@ -196,3 +196,33 @@ def test_cholecystectomy_dissection_does_not_move_without_a_boundary() -> None:
     assert statuses[-1]["new"] == "FAILURE", statuses
     assert not rig.arms["psm1"].servo_goals
     assert not rig.arms["psm2"].servo_goals
+
+
+def test_passes_with_nothing_to_cut_stop_backing_the_hook_off_30_mm_from_the_boundary() -> None:
+    # Twin (builtin seed 30): 23 passes found nothing left to cut and were not seen separated;
+    # each backed the hook off 3 mm, until it stood far up towards the camera, its keypoints
+    # were misread there and the vision/kinematics monitor faulted the run. From the first
+    # energy on, the whole boundary here lies 4 mm off where it was mapped (free edge that
+    # moved), so no pass has anything to cut and none sees separation (the Scenes carry no
+    # masks for the map to look under).
+    holder: dict[str, Rig] = {}
+
+    def moved(scene: Scene, t: float) -> Scene:
+        rig = holder.get("rig")
+        if rig is None or not rig.energy_unit.on_intervals():
+            return scene
+        whole = make_scene(t, shape="curved", latency=LATENCY).boundary_points
+        return dataclasses.replace(scene, boundary_points=whole + np.array([0.004, 0.0, 0.0]))
+
+    rig = rig_seeing("cholecystectomy_dissection.yaml", moved)
+    holder["rig"] = rig
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=6000)
+    assert rig.state is RunState.FAILED, rig.supervisor.reason
+    passes = [e for e in rig.named("round.end") if e["node"].endswith("dissection_rounds")]
+    assert len(passes) >= 20
+    back_offs = [e for e in rig.named("node.end") if "/back_off_for_next_round/" in e["node"]
+                 and e["node"].endswith("back_off_hook")]
+    # 3 mm each, from a few mm off the boundary to 30 mm off (13 here), and none after;
+    # without the gate, one per pass (39 of 40)
+    assert 1 <= len(back_offs) <= 15, f"{len(back_offs)} back-offs in {len(passes)} passes"
