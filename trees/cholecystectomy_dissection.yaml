@@ -111,7 +111,7 @@ root:
               # came; the map asks whether anything that may be attached is left.
               until:
                 condition: separated
-                params: {min_points: 5, frames: 3, dissected: {}}
+                params: {min_points: 3, frames: 3, dissected: {}}
               # Passes that find nothing left to cut end at once; the count bounds the looks
               # as well as the rounds (seed 46 was seen separated at pass 15 of 15; seed 83,
               # separated in the twin, had 2 of its 3 confirming looks when pass 25 of 25 ended).
@@ -125,10 +125,15 @@ root:
                     - sequence:
                         name: round_while_attached
                         children:
-                          # something left to cut: boundary that may still be attached
+                          # something left to cut: boundary that may still be attached.
+                          # 3 points, not 5: the last attachment can show as a stump of 3
+                          # (oracle seed 95: the firm neck, 40 passes without a round, 0.91).
+                          # DESIGN §8.2's 5 boundary points still guard the energy (the
+                          # Scene's boundary, freed edge included), and `separated` uses the
+                          # same 3, so a stump a round would cut is never called separated.
                           - condition: attached_boundary
                             name: attached_boundary_left
-                            params: {min_points: 5, max_age: 300 ms}
+                            params: {min_points: 3, max_age: 300 ms}
                           # A grasp that slipped or tore during a round leaves the forceps
                           # closed on nothing, and every re-tension after it fails at once
                           # (twin seed 12): clear the hook, open and lift the empty jaws, and
@@ -191,7 +196,7 @@ root:
                                 params: {max_age: 300 ms, min_points: 0, new: true}
                           - condition: separated
                             name: boundary_gone
-                            params: {min_points: 5, frames: 1, dissected: {}}
+                            params: {min_points: 3, frames: 1, dissected: {}}
                     # The round failed with boundary left (an energy interlock tripped: the
                     # hook strayed more than 2 mm from a boundary that moved as it was cut; the
                     # start could not be reached): energy is already off; back the hook off and

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,7 @@ class Tissue:
         self.cut: set[int] = set()
         self.dwell = np.zeros(20)
         self.last_t = 0.0
+        self.points = np.zeros((0, 3))  # the latest Scene's whole boundary, cut or not
         self.grasp_y = float(make_scene(0.0, shape="curved").grasp_point[1])  # type: ignore[index]
 
     def __call__(self, t: float, rig: Rig | None) -> Scene:
@@ -41,7 +43,7 @@ class Tissue:
             pulled = max(0.0, self.grasp_y - float(camera_tip(rig, "psm2")[1]))
         deviation = max(0.0015 - 0.25 * pulled, 0.0002)
         scene = make_scene(t, shape="curved", sagitta=deviation / PER_SAGITTA, latency=LATENCY)
-        points = scene.boundary_points
+        points = self.points = scene.boundary_points
         dt, self.last_t = max(0.0, t - self.last_t), t
         near = np.zeros(points.shape[0], dtype=bool)
         if rig is not None and rig.energy_unit.is_on:
@@ -226,3 +228,43 @@ def test_passes_with_nothing_to_cut_stop_backing_the_hook_off_30_mm_from_the_bou
     # 3 mm each, from a few mm off the boundary to 30 mm off (13 here), and none after;
     # without the gate, one per pass (39 of 40)
     assert 1 <= len(back_offs) <= 15, f"{len(back_offs)} back-offs in {len(passes)} passes"
+
+
+def test_a_stump_of_three_attached_boundary_points_gets_a_round_of_its_own() -> None:
+    # Twin (oracle seed 95, sixth session): every attachment but the firm neck was cut, and the
+    # Scene showed 347 boundary points, 3 of them where the boundary was attached and not cut
+    # over (the rest freed edge beside the liver). A round asked for 5: 40 passes looked and
+    # backed off and the run failed at 0.91. With 3 the neck was cut in one round and the run
+    # succeeded. Here, after the first pass, the boundary but its last 3 points has moved 4 mm off
+    # where it was mapped; those 3 hold until the hook cuts them, then no boundary is left.
+    holder: dict[str, Any] = {}
+
+    def neck_left(scene: Scene, t: float) -> Scene:
+        rig, tissue = holder.get("rig"), holder["tissue"]
+        passes = [] if rig is None else [e for e in rig.named("round.start")
+                                         if e["label"] == "dissection_rounds"]
+        if len(passes) < 2:  # the first pass cuts most of the boundary, as in the twin
+            return scene
+        whole = tissue.points
+        n = whole.shape[0]
+        held = [i for i in range(n - 3, n) if i not in tissue.cut]
+        if not held:
+            return dataclasses.replace(scene, boundary_points=whole[:0])
+        freed = whole[: n - 3] + np.array([0.0, -0.004, 0.0])
+        return dataclasses.replace(scene, boundary_points=np.vstack([freed, whole[held]]))
+
+    tissue = Tissue()
+    holder["tissue"] = tissue
+    live = LiveScenes(lambda t, rig: neck_left(tissue(t, rig), t))
+    loaded = load_tree(TREES / "cholecystectomy_dissection.yaml", skills=registry.skills,
+                       conditions=registry.conditions)
+    rig = Rig.from_loaded(loaded, scenes=live)
+    live.rig = rig
+    holder["rig"] = rig
+    rig.arms["psm2"].jaw.holding_tissue = True
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=4000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    n = tissue.points.shape[0]
+    neck = set(range(n - 3, n))
+    assert neck <= tissue.cut, f"of the neck's points, cut: {sorted(neck & tissue.cut)}"
