@@ -21,10 +21,26 @@ PCH keypoint but the hook's tip occluded, by 3-15 mm of shaft, at the boundary),
 loses the instrument exactly when it cuts. Leaning the shaft back by 30-40 deg keeps the hook
 off the liver (the reason for the orthogonal alignment) and shows the instrument from the
 side, as a PSM entering through its own port does. 0 (the default) is the paper's mapping.
+
+``view_tilt`` chooses the orientation from the camera's view of the tool instead: once, on the
+first Scene with a boundary, the skill scores orientations within ``view_tilt`` of the mapped
+one — the tool axis tilted by 0, 10, 20 … degrees toward twelve directions, each rolled by 0 or
+±``view_roll`` about it — by how many of the tool's keypoints the camera would see with the
+tool point at five points along the boundary, where the hook will cut
+(:func:`skills.tool_view.keypoints_in_view`: the shaft runs from the wrist to the arm's remote
+centre of motion and hides what lies behind it). The most wins; of those, the smallest turn
+from the mapped orientation. The chosen turn is kept, relative to the surface frame, for the
+rest of the skill. A fixed lean cannot do it: the shaft's direction is set by the remote
+centre, not by the wrist, and where it lies 12-27 deg off the line of sight (twin seeds 85-95)
+the 35 deg lean left every keypoint but the hook's tip 20-30 mm behind the shaft on oracle
+seed 90, whose every round then lost the track. It needs the arm's visual correction to know
+the tool's keypoints (``keypoint_offsets``, as a run's config gives them); without it, and
+without a projection in the Scene, ``lean`` applies and the detail says so.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from typing import Any, ClassVar, Literal
@@ -33,10 +49,12 @@ import numpy as np
 import numpy.typing as npt
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.spatial.transform import Rotation
 
 from executive.geometry import Pose, rotation_between
 from executive.skill import Skill
-from executive.tree.units import Angle, AngularSpeed, Duration
+from executive.tree.units import Angle, AngularSpeed, Duration, Length
+from perception.scene import Scene
 from skills.frames import (
     DISSECT_MAPPING,
     GRASP_MAPPING,
@@ -46,7 +64,8 @@ from skills.frames import (
     rotate_towards,
     rotation_angle,
 )
-from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, scene_problem
+from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, finite_points, scene_problem
+from skills.tool_view import keypoints_in_view
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -88,6 +107,15 @@ class AlignParams(BaseModel):
     tool_z: SurfaceAxis | None = Field(default=None, description="surface axis for tool z")
     lean: Angle = Field(default=0.0, ge=0, le=math.radians(60.0),
                         description="shaft leaned away from the camera's line of sight by this")
+    view_tilt: Angle = Field(
+        default=0.0, ge=0, le=math.radians(60.0),
+        description="choose, within this angle of the mapped orientation, the one that shows "
+                    "the most keypoints along the boundary (0: off; needs the tool's keypoints)")
+    view_roll: Angle = Field(default=math.radians(45.0), ge=0, le=math.radians(90.0),
+                             description="the roll about the tool axis tried each side")
+    shaft_start: Length = Field(default=0.0095, gt=0,
+                                description="back along the tool's -z to where the shaft begins")
+    shaft_radius: Length = Field(default=0.0042, gt=0)
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
     @model_validator(mode="after")
@@ -116,6 +144,9 @@ class Align(Skill[AlignParams]):
         self._mapping = self.params.mapping()
         self._hold_position = arm.setpoint_cp_camera().value.position
         self._last_command: float | None = None
+        #: the view's turn from the mapped orientation, in the tool frame (None: not chosen yet)
+        self._view: FloatArray | None = None
+        self._view_note = ""
 
     def on_tick(self) -> Status:
         now = self.now()
@@ -128,14 +159,18 @@ class Align(Skill[AlignParams]):
             why = "; ".join(scene.errors) or "not computed"
             return self.fail(f"cannot align: no surface frame in the Scene ({why})")
         target = self._mapping.tool_rotation(frame)
-        if self.params.lean > 0.0:
+        if self.params.view_tilt > 0.0 and self._view is None:
+            self._view, self._view_note = self._choose_view(scene, target)
+        if self._view is not None:
+            target = target @ self._view
+        elif self.params.lean > 0.0:
             target = lean_away_from_camera(target, frame.origin, self.params.lean)
         arm = self.arm(self.params.arm)
         error = rotation_angle(arm.measured_cp().rotation, target)
         if error <= self.params.tolerance:
             return self.succeed(
                 f"aligned ({self.params.role}: {self._mapping.describe()}) within "
-                f"{math.degrees(error):.1f}°"
+                f"{math.degrees(error):.1f}°{self._view_note}"
             )
         dt = (arm.limits.control_period if self._last_command is None
               else max(0.0, now - self._last_command))
@@ -144,3 +179,48 @@ class Align(Skill[AlignParams]):
         arm.servo_cp(Pose(self._hold_position, step))
         self._last_command = now
         return Status.RUNNING
+
+    def _choose_view(self, scene: Scene, mapped: FloatArray) -> tuple[FloatArray | None, str]:
+        """The turn from ``mapped`` (tool frame) that shows the most keypoints along the
+        boundary, with the note for the detail; ``None`` when the model cannot say."""
+        p = self.params
+        arm = self.arm(p.arm)
+        correction = arm.correction
+        offsets = dict(getattr(correction, "keypoint_offsets", None) or {})
+        mask = next(iter(scene.masks.values()), None)
+        boundary = finite_points(np.asarray(scene.boundary_points, dtype=np.float64))
+        why = ("the arm's correction knows no keypoints" if not offsets
+               else "the Scene has no projection" if scene.projection is None or mask is None
+               else "the Scene has no boundary" if boundary.shape[0] == 0 else None)
+        if why is not None or mask is None or scene.projection is None:
+            fallback = (f"leaned {math.degrees(p.lean):.0f}°" if p.lean > 0.0
+                        else "the mapped orientation")
+            return None, f"; view not chosen ({why}): {fallback}"
+        rcm = arm.driver.to_camera(Pose.identity()).position
+        at = boundary[np.linspace(0, boundary.shape[0] - 1, 5).round().astype(int)]
+        tilts = np.arange(0.0, p.view_tilt + 1e-9, math.radians(10.0))
+        best: tuple[int, float, FloatArray] | None = None
+        for tilt, azimuth, roll in itertools.product(
+                tilts, np.radians(np.arange(0.0, 360.0, 30.0)), (0.0, p.view_roll, -p.view_roll)):
+            if tilt == 0.0 and azimuth > 0.0:
+                continue  # untilted, every azimuth is the same orientation
+            turn = (Rotation.from_rotvec([math.cos(azimuth) * tilt, math.sin(azimuth) * tilt, 0.0])
+                    * Rotation.from_rotvec([0.0, 0.0, roll])).as_matrix()
+            rotation = mapped @ turn
+            seen = sum(
+                sum(keypoints_in_view(scene.projection, mask.shape, Pose(point, rotation),
+                                      offsets, rcm, shaft_start=p.shaft_start,
+                                      shaft_radius=p.shaft_radius).values())
+                for point in at)
+            angle = rotation_angle(mapped, rotation)
+            if best is None or (-seen, angle) < (-best[0], best[1]):
+                best = (seen, angle, turn)
+        assert best is not None  # tilt 0, roll 0 is always a candidate
+        plain = sum(
+            sum(keypoints_in_view(scene.projection, mask.shape, Pose(point, mapped), offsets, rcm,
+                                  shaft_start=p.shaft_start, shaft_radius=p.shaft_radius).values())
+            for point in at)
+        total = len(offsets) * at.shape[0]
+        return best[2], (f"; view: turned {math.degrees(best[1]):.0f}° from the mapped "
+                         f"orientation, {best[0]} of {total} keypoint views along the boundary "
+                         f"({plain} unturned)")

@@ -59,14 +59,12 @@ from perception.scene import Scene
 from skills.boundary_targets import min_distances
 from skills.dissection_map import DissectedParams, dissection_of, uncut_mask
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, scene_problem
+from skills.tool_view import covered_by_shaft, shaft_samples
 
 __all__ = ["ClearView", "ClearViewParams", "hidden_by_shaft", "shaft_samples"]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
-
-#: The nearest a shaft sample is taken to the camera (its image beyond is not meaningful).
-NEAR_PLANE = 0.005
 
 
 class ClearViewParams(BaseModel):
@@ -95,34 +93,14 @@ class ClearViewParams(BaseModel):
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
 
-def shaft_samples(tip: npt.ArrayLike, rcm: npt.ArrayLike, spacing: float) -> FloatArray:
-    """Points every ``spacing`` from ``tip`` toward ``rcm`` (both ends included), camera frame,
-    those nearer the camera than :data:`NEAR_PLANE` dropped."""
-    a = np.asarray(tip, dtype=np.float64)
-    b = np.asarray(rcm, dtype=np.float64)
-    n = max(2, math.ceil(float(np.linalg.norm(b - a)) / spacing) + 1)
-    samples = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-    return np.asarray(samples[samples[:, 2] > NEAR_PLANE], dtype=np.float64)
-
-
 def hidden_by_shaft(scene: Scene, points: FloatArray, shaft: FloatArray, radius: float,
                     margin: float) -> BoolArray:
-    """Which of ``points`` (camera frame) the capsule through ``shaft`` (its samples) hides.
-
-    In the image: a point is hidden when a sample's disc (``radius`` at the sample's depth)
-    comes within ``margin`` (at the point's depth) of the point's pixel.
-    """
-    hidden = np.zeros(points.shape[0], dtype=bool)
-    if points.shape[0] == 0 or shaft.shape[0] == 0 or scene.projection is None:
-        return hidden
-    focal = float(scene.projection[0, 0])
-    uv_points = scene.project(points)
-    uv_shaft = scene.project(shaft)
-    if uv_points is None or uv_shaft is None:  # checked above; for the type checker
-        return hidden
-    reach = (focal * radius / shaft[:, 2])[None, :] + (focal * margin / points[:, 2])[:, None]
-    gaps = np.linalg.norm(uv_points[:, None, :] - uv_shaft[None, :, :], axis=2)
-    return np.asarray(np.any(gaps < reach, axis=1), dtype=bool)
+    """Which of ``points`` (camera frame) the capsule through ``shaft`` (its samples) hides in
+    ``scene``'s image (:func:`skills.tool_view.covered_by_shaft`; the map's points lie on the
+    tissue, behind any shaft)."""
+    if scene.projection is None:
+        return np.zeros(points.shape[0], dtype=bool)
+    return covered_by_shaft(scene.projection, points, shaft, radius, margin)
 
 
 def _in_image(scene: Scene, points: FloatArray) -> BoolArray:
