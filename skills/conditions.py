@@ -182,9 +182,16 @@ class Separated(Condition[SeparatedParams]):
             # A few covered points are allowed when nothing else shows attachment: with every
             # attachment cut the freed edge settled within the 3 mm margin of 3 of 15 uncut
             # points and stayed there (seed 75, --bias-mm 5: 23 passes, never separated).
-            allowed = 0 if self.params.dissected is None else self.params.dissected.max_covered
+            # And a point or two unseen: the instrument whose pixels lie within the 3 mm margin
+            # of so few map points lies beside the map's end, not over an attachment (an
+            # attachment's stretch spans several), and it may never move off (oracle seed 87,
+            # seventh evaluation: every attachment cut, 1 of 114 uncut map points never seen
+            # clear of instruments, 40 passes and never called separated).
+            dissected = self.params.dissected
+            allowed = 0 if dissected is None else dissected.max_covered
+            unseen = 0 if dissected is None else dissected.max_unseen
             gone = (evidence.remaining < self.params.min_points
-                    and evidence.bare_but(allowed)
+                    and evidence.bare_but(allowed, unseen)
                     and evidence.in_place < self.params.min_points)
         else:
             # A boundary the instruments hide is not a boundary gone: twin seed 11 "separated"

@@ -137,6 +137,11 @@ class DissectedParams(BaseModel):
         description="separation: this many uncut attached points (of the 0.5 mm map: 2 mm) "
                     "may still show gallbladder within the margin — a freed edge that settled "
                     "beside them — where nothing else says attached")
+    max_unseen: int = Field(
+        default=2, ge=0,
+        description="separation: this many uncut attached points (1 mm of the map) may stay "
+                    "unseen since the last energy: an instrument's pixels within the margin "
+                    "of so few points lie beside the map's end, not over an attachment")
 
 
 def dissection_of(runtime: Runtime) -> DissectionMap | None:
@@ -238,10 +243,10 @@ class AttachedEvidence:
         """Every uncut point was seen since the last energy, and bare when last seen."""
         return self.bare_but(0)
 
-    def bare_but(self, max_covered: int) -> bool:
-        """Every uncut point was seen since the last energy, and at most ``max_covered`` of
-        them showed gallbladder when last seen."""
-        return self.unseen == 0 and self.covered <= max_covered
+    def bare_but(self, max_covered: int, max_unseen: int = 0) -> bool:
+        """At most ``max_unseen`` uncut points were not seen since the last energy, and at
+        most ``max_covered`` of them showed gallbladder when last seen."""
+        return self.unseen <= max_unseen and self.covered <= max_covered
 
 
 class BareWatch:

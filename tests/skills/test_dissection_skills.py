@@ -371,3 +371,33 @@ def test_a_gallbladder_mapped_with_its_interface_in_view_may_run_out_of_the_imag
     result = separated.check(rig.runtime)
     assert result.ok, result.reason
     assert result.values["gallbladder_at_image_edge_px"] == 40
+
+
+def _tool_beyond_the_end(gap_px: int) -> np.ndarray:
+    """An instrument's pixels (a 16 px square) ``gap_px`` past the uncut end of the map, along
+    the boundary's image direction."""
+    tool = np.zeros(SHAPE, dtype=bool)
+    uv = BOUNDARY[-2:, :2] / BOUNDARY[-2:, 2:3] * 600.0 + [320.0, 256.0]
+    ahead = (uv[1] - uv[0]) / np.linalg.norm(uv[1] - uv[0])
+    u, v = (uv[1] + ahead * (gap_px + 8)).astype(int)
+    tool[v - 8:v + 8, u - 8:u + 8] = True
+    return tool
+
+
+@pytest.mark.parametrize(("gap_px", "unseen", "separated"), [(20, 1, True), (12, 2, True),
+                                                             (6, 3, False), (0, 4, False)])
+def test_an_instrument_beside_the_maps_end_does_not_bar_separation(
+        gap_px: int, unseen: int, separated: bool) -> None:
+    # Oracle seed 87 (seventh evaluation): every attachment cut, one of 114 uncut map points
+    # never seen clear of instruments (which instrument was not diagnosed), 40 passes and
+    # never called separated. Within the 3 mm margin of only a point or two, an instrument
+    # lies beside the end; over an attachment it hides the several points of its stretch.
+    tissue = Tissue()
+    tissue.freed = True
+    tissue.tool_over = _tool_beyond_the_end(gap_px)
+    rig = serving(tissue, DissectionMap(BOUNDARY, cut=BOUNDARY[:16]))
+    check = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
+    next_scene(rig)
+    result = check.check(rig.runtime)
+    assert result.values["uncut_unseen"] == unseen
+    assert result.ok is separated, result.reason
