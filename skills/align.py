@@ -65,7 +65,7 @@ from skills.frames import (
     rotation_angle,
 )
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, finite_points, scene_problem
-from skills.tool_view import keypoints_in_view
+from skills.tool_view import DEFAULT_SHAFT_RADIUS, DEFAULT_SHAFT_START, keypoints_in_view
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -113,9 +113,9 @@ class AlignParams(BaseModel):
                     "the most keypoints along the boundary (0: off; needs the tool's keypoints)")
     view_roll: Angle = Field(default=math.radians(45.0), ge=0, le=math.radians(90.0),
                              description="the roll about the tool axis tried each side")
-    shaft_start: Length = Field(default=0.0095, gt=0,
+    shaft_start: Length = Field(default=DEFAULT_SHAFT_START, gt=0,
                                 description="back along the tool's -z to where the shaft begins")
-    shaft_radius: Length = Field(default=0.0042, gt=0)
+    shaft_radius: Length = Field(default=DEFAULT_SHAFT_RADIUS, gt=0)
     max_scene_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
     @model_validator(mode="after")
@@ -198,6 +198,16 @@ class Align(Skill[AlignParams]):
             return None, f"; view not chosen ({why}): {fallback}"
         rcm = arm.driver.to_camera(Pose.identity()).position
         at = boundary[np.linspace(0, boundary.shape[0] - 1, 5).round().astype(int)]
+        projection, size = scene.projection, mask.shape
+
+        def views(rotation: FloatArray) -> int:
+            """Keypoint views the model gives with the tool point at each of ``at``."""
+            return sum(
+                sum(int(seen) for seen in keypoints_in_view(
+                    projection, size, Pose(point, rotation), offsets, rcm,
+                    shaft_start=p.shaft_start, shaft_radius=p.shaft_radius).values())
+                for point in at)
+
         tilts = np.arange(0.0, p.view_tilt + 1e-9, math.radians(10.0))
         best: tuple[int, float, FloatArray] | None = None
         for tilt, azimuth, roll in itertools.product(
@@ -207,19 +217,12 @@ class Align(Skill[AlignParams]):
             turn = (Rotation.from_rotvec([math.cos(azimuth) * tilt, math.sin(azimuth) * tilt, 0.0])
                     * Rotation.from_rotvec([0.0, 0.0, roll])).as_matrix()
             rotation = mapped @ turn
-            seen = sum(
-                sum(keypoints_in_view(scene.projection, mask.shape, Pose(point, rotation),
-                                      offsets, rcm, shaft_start=p.shaft_start,
-                                      shaft_radius=p.shaft_radius).values())
-                for point in at)
+            seen = views(rotation)
             angle = rotation_angle(mapped, rotation)
             if best is None or (-seen, angle) < (-best[0], best[1]):
                 best = (seen, angle, turn)
         assert best is not None  # tilt 0, roll 0 is always a candidate
-        plain = sum(
-            sum(keypoints_in_view(scene.projection, mask.shape, Pose(point, mapped), offsets, rcm,
-                                  shaft_start=p.shaft_start, shaft_radius=p.shaft_radius).values())
-            for point in at)
+        plain = views(mapped)
         total = len(offsets) * at.shape[0]
         return best[2], (f"; view: turned {math.degrees(best[1]):.0f}° from the mapped "
                          f"orientation, {best[0]} of {total} keypoint views along the boundary "

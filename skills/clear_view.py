@@ -59,7 +59,12 @@ from perception.scene import Scene
 from skills.boundary_targets import min_distances
 from skills.dissection_map import DissectedParams, dissection_of, uncut_mask
 from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, scene_problem
-from skills.tool_view import covered_by_shaft, shaft_samples
+from skills.tool_view import (
+    DEFAULT_SHAFT_RADIUS,
+    DEFAULT_SHAFT_START,
+    covered_by_shaft,
+    shaft_samples,
+)
 
 __all__ = ["ClearView", "ClearViewParams", "hidden_by_shaft", "shaft_samples"]
 
@@ -72,10 +77,10 @@ class ClearViewParams(BaseModel):
 
     arm: str
     forceps_arm: str | None = Field(default="psm2", description="whose shaft to keep clear of")
-    shaft_radius: Length = Field(default=0.0042, gt=0, le=0.01,
+    shaft_radius: Length = Field(default=DEFAULT_SHAFT_RADIUS, gt=0, le=0.01,
                                  description="the instrument's shaft (dVRK: 8.4 mm across)")
     shaft_start: Length = Field(
-        default=0.0095, ge=0, le=0.03,
+        default=DEFAULT_SHAFT_START, ge=0, le=0.03,
         description="how far back along the tool's -z the shaft begins (the PCH's clevis); "
                     "the hook's tool point lies off the shaft's axis once the tool leans")
     model_margin: Length = Field(

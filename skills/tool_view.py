@@ -37,6 +37,11 @@ BoolArray = npt.NDArray[np.bool_]
 #: The nearest a shaft sample is taken to the camera (its image beyond is not meaningful).
 NEAR_PLANE = 0.005
 
+#: The PCH's geometry as the skills model it (the dVRK's 8.4 mm shaft; the clevis from the tool
+#: point back to where the shaft begins): the defaults of ``clear_view`` and ``align``.
+DEFAULT_SHAFT_RADIUS = 0.0042
+DEFAULT_SHAFT_START = 0.0095
+
 #: A keypoint this far or further off the tool axis lies on the clevis' surface, and is seen
 #: only from the side it faces.
 SURFACE_OFFSET = 0.001
