@@ -31,6 +31,7 @@ and ``surgex train kpt`` share one collection.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections import Counter
@@ -56,6 +57,7 @@ __all__ = [
     "TaskRun",
     "collect_task_run",
     "frames_of_runs",
+    "task_digest",
     "task_run_cached",
     "task_run_path",
 ]
@@ -293,9 +295,21 @@ def collect_task_run(
     )
 
 
+def task_digest(tree: str | Path = TASK_TREE, config: str | Path = TASK_CONFIG) -> str:
+    """The first 12 hex digits of the SHA-256 of the tree's and the config's bytes.
+
+    Part of a cached run's name: a run collected with another tree (the hook leaned, then
+    turned by ``view_tilt``) shows other poses, and must not be taken for this tree's.
+    """
+    digest = hashlib.sha256()
+    for path in (Path(tree), Path(config)):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def task_run_path(directory: Path, seed: int, every: int, duration: float) -> Path:
-    """Where :func:`task_run_cached` keeps one run."""
-    return directory / f"task_run_{seed}_every{every}_{duration:g}s.npz"
+    """Where :func:`task_run_cached` keeps one run of the default tree and config."""
+    return directory / f"task_run_{seed}_every{every}_{duration:g}s_{task_digest()}.npz"
 
 
 def task_run_cached(

@@ -41,6 +41,7 @@ from sim.task_frames import (
     TASK_SEED_START,
     TASK_VALIDATION_SEEDS,
     frames_of_runs,
+    task_digest,
     task_run_cached,
 )
 
@@ -230,6 +231,7 @@ def train_on_twin(
         task_provenance = {
             "tree": "trees/cholecystectomy_dissection.yaml",
             "config": "config/run.yaml, autonomy full, perception oracle, cloud depth",
+            "tree_and_config_sha256": task_digest(),
             "every": task.every,
             "duration_s": task.duration,
         }

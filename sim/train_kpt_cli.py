@@ -24,6 +24,13 @@ keypoints are seen in few frames (CentralScrew, the tip anchor, in ≈ 8 %):
 With both, CentralScrew is seen in 26 % of the training frames; StartHook and CentralHook in
 0.0 and 0.2 % (the hook hides them), so the network practically never reports them.
 
+Neither placement bends the wrist: the tool axis lies on the line from the RCM (± ≈ 0.01 rad),
+while ``align``'s ``view_tilt`` turns the hook up to 40° off that line to show its keypoints
+to the camera. The network trained on straight wrists lost the turned hook (builtin seed 96:
+no PCH track from the start), so each tool, with :data:`WRIST_BEND_PROBABILITY` per frame, is
+then bent at the wrist by up to :data:`MAX_WRIST_BEND` about a random axis across its shaft
+(the shaft still runs from the RCM to the wrist, as the twin draws it).
+
 Neither placement is a pose the task's skills give (the FBF descending along the surface
 frame's −x onto the grasp point, jaws closed then open 60°, then pulling; the PCH orthogonal
 to the surface with a 35° lean, following the boundary), so with ``--task-runs`` frames of the
@@ -56,7 +63,9 @@ __all__ = [
     "DEFAULT_KPT_WEIGHTS",
     "FACING_PROBABILITY",
     "FACING_ROLL_JITTER",
+    "MAX_WRIST_BEND",
     "WORKING_PROBABILITY",
+    "WRIST_BEND_PROBABILITY",
     "register_kpt",
     "render_keypoint_scene",
     "train_keypoints",
@@ -75,6 +84,11 @@ WORKING_PROBABILITY = 0.5
 FACING_PROBABILITY = 0.5
 #: ± this much roll (radians) about the facing orientation
 FACING_ROLL_JITTER = 0.7
+
+#: per tool and frame: bend the wrist off the RCM line (after either placement)
+WRIST_BEND_PROBABILITY = 0.5
+#: the largest wrist bend, radians (``align``'s ``view_tilt`` turns the hook up to 40°)
+MAX_WRIST_BEND = math.radians(45.0)
 
 #: the tool axis that looks at the camera when the tool "faces" it (tool frame, negated)
 _FACE_AXIS = {"pch": 1, "fbf": 0}
@@ -142,6 +156,28 @@ def _face_camera(backend: SimBackend, rng: np.random.Generator) -> None:
             world.set_tool_pose_world(tool, Pose(pose.position, rotation))
 
 
+def _bend_wrists(backend: SimBackend, rng: np.random.Generator) -> None:
+    """Bend each tool, with :data:`WRIST_BEND_PROBABILITY`, by up to :data:`MAX_WRIST_BEND`.
+
+    The bend is a rotation of the tool frame about an axis across the shaft (uniform in
+    direction); the tip stays where it is, the twin redraws the shaft from the RCM.
+    """
+    from executive.geometry import Pose
+
+    world = backend.world
+    for tool, arm in (("fbf", world.fbf), ("pch", world.pch)):
+        bend = rng.random() < WRIST_BEND_PROBABILITY
+        angle = rng.uniform(0.0, MAX_WRIST_BEND)
+        direction = rng.uniform(-math.pi, math.pi)
+        if not bend:
+            continue
+        pose = arm.true_pose_world
+        x, y = pose.rotation[:, 0], pose.rotation[:, 1]
+        across = math.cos(direction) * x + math.sin(direction) * y
+        bent = Pose.from_rotvec(np.zeros(3), angle * across).rotation @ pose.rotation
+        world.set_tool_pose_world(tool, Pose(pose.position, bent))
+
+
 def render_keypoint_scene(
     seed: int,
     frames_per_scene: int = 4,
@@ -161,6 +197,7 @@ def render_keypoint_scene(
     cfg = _twin_config(config)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
     facing = np.random.default_rng(np.random.SeedSequence([seed, 0xFACE]))
+    bending = np.random.default_rng(np.random.SeedSequence([seed, 0xB0D]))
     frames: list[tuple[UInt8Array, dict[str, FloatArray]]] = []
     with create(cfg, seed) as backend:
         cuttable = len(backend.world.anatomy.boundary) - cfg.tissue.firm_neck_attachments
@@ -172,6 +209,7 @@ def render_keypoint_scene(
                 _place_at_work(backend, facing)
             else:
                 _face_camera(backend, facing)
+            _bend_wrists(backend, bending)
             backend.clock.sleep_until(backend.clock.now() + 0.1)  # jaw lag, tissue settles
             frame = backend.camera.capture(depth=True, labels=False, keypoints=True)
             if frame.keypoints is None:
@@ -222,7 +260,9 @@ def train_keypoints(
         train=train,
         save=save_weights,
         progress_every=100,
-        provenance={"facing_probability": FACING_PROBABILITY},
+        provenance={"facing_probability": FACING_PROBABILITY,
+                    "wrist_bend_probability": WRIST_BEND_PROBABILITY,
+                    "max_wrist_bend_deg": round(math.degrees(MAX_WRIST_BEND), 3)},
         render_from=lambda source, seeds, count: render_dataset(source, seeds, count),
         task_frame=task_frame,
         concatenate=KeypointDataset.concatenate,

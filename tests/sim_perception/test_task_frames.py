@@ -226,3 +226,14 @@ def test_builtin_keypoints_find_the_forceps_center_while_it_approaches(
     print(f"\nFBF Center error, approach frames (px): {np.round(errors, 2).tolist()}")
     assert np.median(errors) <= 3.0, errors  # the keypoint bar (tests/sim_keypoints)
     assert np.isfinite(errors).all(), errors  # detected in every frame
+
+
+def test_a_cached_run_of_another_tree_is_not_taken_for_this_trees(tmp_path: Path) -> None:
+    """The cache name carries the tree's and config's digest: runs of the leaned-hook tree
+    (before ``view_tilt``) must not train a network for the turned hook."""
+    from sim.task_frames import TASK_CONFIG, TASK_TREE, task_digest
+
+    other = tmp_path / "tree.yaml"
+    other.write_text(TASK_TREE.read_text() + "# the same tree, edited\n")
+    assert task_digest(other, TASK_CONFIG) != task_digest()
+    assert task_digest() in task_run_path(tmp_path, TASK_SEED_START, EVERY, DURATION).name
