@@ -364,7 +364,14 @@ def _extract(
     if occluded:
         sample_valid &= ~occluder[sample_px[:, 1], sample_px[:, 0]]
     valid_fraction = float(sample_valid.mean()) if sample_valid.size else 0.0
-    if skeleton_points.shape[0] == 0:
+    # The skeleton of the organ with the instruments over it filled in can run under them for
+    # its whole length (twin seed 92, oracle: the forceps' shaft over the sac, 46 000 px of
+    # instrument inside the hull of 9 000 px of visible organ; "no valid 3D point" 36 times in
+    # a row and no round could start). The boundary is still measured on the visible contour;
+    # only what needs the skeleton in 3D — the surface frame and the grasp point — is not.
+    skeleton_hidden = (skeleton_points.shape[0] == 0 and occluded
+                       and bool(np.all(np.isfinite(skel_xyz_all), axis=1).any()))
+    if skeleton_points.shape[0] == 0 and not skeleton_hidden:
         return BoundaryResult(
             skeleton_pixels=skel_px,
             cloud_valid_fraction=valid_fraction,
@@ -423,6 +430,9 @@ def _extract(
         run_side.append(side_of_run)
         contact[side_of_run] += run.size
     notes: list[str] = []
+    if skeleton_hidden:
+        notes.append("the gallbladder's skeleton lies under instruments: no surface frame "
+                     "and no grasp point")
     if n_hidden and n_hidden >= params.occlusion_note_fraction * contour.shape[0]:
         notes.append(
             f"{100.0 * n_hidden / contour.shape[0]:.0f} % of the gallbladder contour is occluded "
@@ -486,15 +496,17 @@ def _extract(
         & (sample_along <= along_b.max())
     )
     region = sample_xyz[between]
-    skeleton_centre = _path_midpoint(skeleton_points, skeleton_pixels)
     frame: SurfaceFrame | None = None
     grasp: FloatArray | None = None
-    if region.shape[0] < params.min_frame_points:
+    if skeleton_hidden:
+        pass  # noted above: the frame's origin and the grasp line start on the skeleton
+    elif region.shape[0] < params.min_frame_points:
         notes.append(
             f"too few cloud points between skeleton and boundary for a frame "
             f"({region.shape[0]} < {params.min_frame_points})"
         )
     else:
+        skeleton_centre = _path_midpoint(skeleton_points, skeleton_pixels)
         frame = _surface_frame(region, skeleton_centre, boundary_points, params.frame_axes)
         if frame is None:
             notes.append("surface points between skeleton and boundary are degenerate")

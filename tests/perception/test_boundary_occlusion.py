@@ -93,3 +93,37 @@ def test_no_instrument_mask_is_the_old_behaviour() -> None:
                          instruments=np.zeros_like(scene.gallbladder))
     assert np.array_equal(a.boundary_points, b.boundary_points)
     assert b.occluded_points == 0
+
+
+def test_a_shaft_along_the_skeleton_leaves_the_boundary_without_a_frame() -> None:
+    """Twin seed 92: the forceps' shaft lay along the sac, its skeleton ran under it, and the
+    extractor reported no boundary at all ("no valid 3D point on the gallbladder skeleton")
+    for 36 Scenes in a row, though the attached edge was in plain view."""
+    scene = _scene()
+    v = np.arange(HEIGHT)[:, None].repeat(WIDTH, axis=1)
+    band = (v >= 205) & (v < 255)  # along the major axis, over the skeleton, end to end
+    cloud = scene.cloud.copy()
+    cloud[band] *= (cloud[band][:, 2:3] - 0.02) / cloud[band][:, 2:3]
+    gb, liver = scene.gallbladder & ~band, scene.liver & ~band
+    result = extract_boundary(gb, liver, None, cloud, instruments=band)
+    assert result.ok, result.error
+    assert coverage(result.boundary_points, scene.interface) >= 0.8
+    assert mean_error(result.boundary_points, scene.interface) <= 0.001
+    # what needs the skeleton in 3D is not made up
+    assert result.skeleton_points.shape == (0, 3)
+    assert result.surface_frame is None
+    assert result.grasp_point is None
+    assert result.quality is BoundaryQuality.DEGRADED
+    assert any("skeleton lies under instruments" in note for note in result.notes)
+
+
+def test_a_skeleton_on_nan_cloud_is_still_no_boundary() -> None:
+    """Only instruments excuse the skeleton: where the cloud itself is NaN, nothing is lifted."""
+    scene = _scene()
+    cloud = scene.cloud.copy()
+    cloud[scene.gallbladder] = np.nan
+    result = extract_boundary(scene.gallbladder, scene.liver, None, cloud,
+                              instruments=np.zeros_like(scene.gallbladder))
+    assert not result.ok
+    assert result.error is not None
+    assert "no valid 3D point on the gallbladder skeleton" in result.error
