@@ -84,6 +84,10 @@ camera:
   working_distance: {low: "80 mm", high: "120 mm"}
   tilt: {low: "20 deg", high: "34 deg"}
   azimuth: {low: "-14 deg", high: "14 deg"}
+  # Half-field fraction kept clear round the gallbladder at rest; where the drawn distance
+  # would crop it the camera backs off (up to the far working distance): 13 of seeds 0-120
+  # and 2000-2009 (8 were cropped outright, 103 and 2005 among them).
+  frame_margin: 0.05
   znear: "10 mm"
   zfar: "500 mm"
   depth: true

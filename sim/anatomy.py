@@ -12,12 +12,13 @@ liver curvature; colours and the liver texture; the light; the endoscope pose.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from sim.config import SimConfig
+from sim.config import CameraConfig, SimConfig
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -119,6 +120,21 @@ def _look_rotation(forward: FloatArray, right_hint: FloatArray) -> FloatArray:
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
+
+
+def _framing_distance(points: FloatArray, target: FloatArray, rotation: FloatArray,
+                      cam: CameraConfig) -> float:
+    """The least distance from ``target`` along the optical axis (``rotation``'s z) at which
+    every point projects inside the image less ``cam.frame_margin`` of each half-field.
+
+    A point at (x, y, z) in a frame at ``target`` with the camera's axes is seen from distance
+    d at |x| / (z + d) in tangent units, inside the margin when d ≥ |x| / t_x − z.
+    """
+    tan_y = math.tan(cam.fovy / 2.0) * (1.0 - cam.frame_margin)
+    tan_x = tan_y * cam.width / cam.height
+    local = (np.asarray(points, dtype=np.float64) - target) @ rotation
+    needed = np.maximum(np.abs(local[:, 0]) / tan_x, np.abs(local[:, 1]) / tan_y) - local[:, 2]
+    return float(needed.max())
 
 
 def _texture(rng: np.random.Generator, size: int, base: FloatArray) -> npt.NDArray[np.uint8]:
@@ -280,6 +296,11 @@ def generate(config: SimConfig, seed: int) -> Anatomy:
         [-np.sin(tilt) * np.cos(azimuth), -np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)]
     )
     rotation = _look_rotation(forward, np.array([0.0, 1.0, 0.0]))
+    # Twin seeds 103 and 2005 showed the sac running out of the image from the start, and
+    # their runs ended "what lies beyond may still be attached": no view a surgeon would hand
+    # to an autonomous task. Backing off keeps every other seed's draw unchanged.
+    distance = max(distance, min(_framing_distance(flat, target, rotation, cam),
+                                 cam.working_distance.high))
     position = target - distance * rotation[:, 2]
     light_position = position + rng.uniform(-0.01, 0.01, size=3)
     light_direction = target - light_position

@@ -162,6 +162,10 @@ class CameraConfig(_Model):
     working_distance: LengthRange = LengthRange(low=0.08, high=0.12)
     tilt: AngleRange = AngleRange(low=0.35, high=0.6)  # from looking straight down
     azimuth: AngleRange = AngleRange(low=-0.25, high=0.25)
+    #: fraction of the half-field (each axis) kept clear round the gallbladder at rest: where
+    #: the drawn distance would crop it, the camera backs off along its axis (up to
+    #: ``working_distance.high``), as a surgeon frames the organ before an autonomous task
+    frame_margin: float = Field(0.05, ge=0.0, lt=1.0)
     znear: Length = 0.01
     zfar: Length = 0.5
     depth: bool = True

@@ -148,3 +148,29 @@ def test_a_keypoint_under_a_surface_other_than_its_own_tool_is_not_reported(
     assert not reported(0.004, "pch")  # beyond the own-tool tolerance
     assert reported(0.0003, "gallbladder")  # touching it, within the cover tolerance
     assert reported(0.001, None)  # without labels: the own-tool tolerance, as before
+
+
+def test_the_endoscope_frames_the_whole_gallbladder_at_rest() -> None:
+    """Every seed's view shows the sac whole, a margin from the image's edges, within the
+    working distance: a view that crops the sac leaves attachments nobody can see (seeds 103
+    and 2005 ended "what lies beyond may still be attached")."""
+    import math
+
+    from sim.anatomy import generate
+    from sim.backend import DEFAULT_CONFIG
+    from sim.config import load_config
+
+    config = load_config(DEFAULT_CONFIG)
+    cam = config.camera
+    f = (cam.height / 2.0) / math.tan(cam.fovy / 2.0)
+    margin_u = 0.5 * cam.frame_margin * cam.width
+    margin_v = 0.5 * cam.frame_margin * cam.height
+    for seed in (*range(0, 120, 3), 103, 2005):
+        anatomy = generate(config, seed)
+        local = (anatomy.points - anatomy.camera_position) @ anatomy.camera_rotation
+        u = cam.width / 2.0 + f * local[:, 0] / local[:, 2]
+        v = cam.height / 2.0 + f * local[:, 1] / local[:, 2]
+        assert u.min() >= margin_u - 1e-6 and u.max() <= cam.width - margin_u + 1e-6, seed
+        assert v.min() >= margin_v - 1e-6 and v.max() <= cam.height - margin_v + 1e-6, seed
+        distance = float(np.median(local[:, 2]))
+        assert 0.07 <= distance <= cam.working_distance.high + 0.01, (seed, distance)
