@@ -296,13 +296,18 @@ def collect_task_run(
 
 
 def task_digest(tree: str | Path = TASK_TREE, config: str | Path = TASK_CONFIG) -> str:
-    """The first 12 hex digits of the SHA-256 of the tree's and the config's bytes.
+    """The first 12 hex digits of the SHA-256 of the tree's (and its subtrees') and the
+    config's bytes.
 
     Part of a cached run's name: a run collected with another tree (the hook leaned, then
     turned by ``view_tilt``) shows other poses, and must not be taken for this tree's.
     """
     digest = hashlib.sha256()
-    for path in (Path(tree), Path(config)):
+    # The subtrees a tree includes lie beside it (``trees/dissect_round.yaml``): all of its
+    # folder's trees count, which renames a cache now and then for an unrelated edit, but never
+    # keeps one across a change that matters.
+    siblings = sorted(p for p in Path(tree).parent.glob("*.yaml") if p != Path(tree))
+    for path in (Path(tree), *siblings, Path(config)):
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
 

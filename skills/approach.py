@@ -15,7 +15,12 @@ positive ``offset`` goes past the target (a deeper bite), a negative one stops s
 The path keeps to the approach line (the line through the goal along ``d``): while the tip is
 more than ``line_tolerance`` off that line, it moves to the nearest point of the line on its own
 side of the goal; then along the line to the goal. So the last stretch is always a motion along
-``d``, whatever the start.
+``d``, whatever the start. With ``standoff`` the line is that long: a tip further back is
+first brought to the point ``standoff`` before the goal, straight from where it is. A hook
+turned by ``align``'s ``view_tilt`` has its axis up to 60° off the surface normal, and the
+nearest point of an unbounded line through the boundary's start lay 30 mm aside, out of the
+camera's view (twin seed 96, builtin: every PCH keypoint left the image on the way, the track
+was lost, and each of 31 attempts ended there).
 
 Positions are *true* positions: the tip from :meth:`~executive.skill.ArmHandle.true_pose`
 (kinematics corrected by the bias that vision estimated) and commands through
@@ -120,6 +125,10 @@ class ApproachParams(BaseModel):
     tolerance: Length = Field(default=0.0005, gt=0, le=0.005)
     line_tolerance: Length = Field(default=0.001, gt=0,
                                    description="how far off the approach line the tip may be")
+    standoff: Length | None = Field(
+        default=None, gt=0,
+        description="the approach line's length before the goal (None: unbounded, from "
+                    "wherever the tip projects onto it)")
     require_track: bool = Field(default=True,
                                 description="fail when the instrument's tip track is lost")
     require_converged: bool = Field(
@@ -186,18 +195,22 @@ def scene_target(scene: Scene, target: str, avoid: FloatArray | None = None,
 
 
 def waypoint_on_line(
-    tip: npt.ArrayLike, goal: npt.ArrayLike, direction: npt.ArrayLike, line_tolerance: float
+    tip: npt.ArrayLike, goal: npt.ArrayLike, direction: npt.ArrayLike, line_tolerance: float,
+    standoff: float | None = None,
 ) -> FloatArray:
     """Where to go next so the last stretch runs along ``direction`` into ``goal``.
 
-    Off the line: its nearest point, never beyond the goal. On it: the goal itself.
+    Off the line: its nearest point, never beyond the goal, nor (with ``standoff``) further
+    than ``standoff`` before it. On it: the goal itself.
     """
     p = np.asarray(tip, dtype=np.float64)
     g = np.asarray(goal, dtype=np.float64)
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
-    behind = float((g - p) @ d)  # how far the tip still is before the goal, along d
-    foot: FloatArray = g - d * max(behind, 0.0)
+    behind = max(float((g - p) @ d), 0.0)  # how far the tip still is before the goal, along d
+    if standoff is not None:
+        behind = min(behind, standoff)
+    foot: FloatArray = g - d * behind
     if float(np.linalg.norm(p - foot)) <= line_tolerance:
         return g
     return foot
@@ -301,7 +314,8 @@ class Approach(Skill[ApproachParams]):
                 return self.fail(f"lost track: {lost}{blind}")
             self.blind_ticks += 1
         error = float(np.linalg.norm(tip - goal))
-        waypoint = waypoint_on_line(tip, goal, self._direction, self.params.line_tolerance)
+        waypoint = waypoint_on_line(tip, goal, self._direction, self.params.line_tolerance,
+                                    self.params.standoff)
         if (self.params.open_jaw is not None and not self._opened
                 and bool(np.array_equal(waypoint, goal)) and error <= self.params.open_within):
             self._opened = True  # on the line, close enough: open the jaws, then go on

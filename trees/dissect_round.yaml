@@ -78,6 +78,10 @@ root:
                   target: boundary_start
                   along: "+z"               # down the shaft: the PCH is orthogonal to the surface
                   offset: 0 mm
+                  # The last 10 mm along the shaft, straight to their start before: the hook
+                  # turned by align's view_tilt points its shaft up to 60 deg off the normal,
+                  # and the nearest point of the unbounded line lay out of view (seed 96).
+                  standoff: 10 mm
                   speed: $reposition_speed
                   tolerance: 0.5 mm
                   # where the interlock's 5 mm forceps clearance holds (the same clearance as

@@ -236,4 +236,10 @@ def test_a_cached_run_of_another_tree_is_not_taken_for_this_trees(tmp_path: Path
     other = tmp_path / "tree.yaml"
     other.write_text(TASK_TREE.read_text() + "# the same tree, edited\n")
     assert task_digest(other, TASK_CONFIG) != task_digest()
+    # a subtree beside it counts too
+    same = tmp_path / "same" / TASK_TREE.name
+    same.parent.mkdir()
+    same.write_text(TASK_TREE.read_text())
+    (same.parent / "dissect_round.yaml").write_text("# another round\n")
+    assert task_digest(same, TASK_CONFIG) != task_digest()
     assert task_digest() in task_run_path(tmp_path, TASK_SEED_START, EVERY, DURATION).name

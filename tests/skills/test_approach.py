@@ -340,3 +340,28 @@ def test_blind_travel_is_measured_from_the_true_tip_when_the_track_is_lost_from_
     rig = run(rig_with(tree, JawHidesAnchor(), bias=BIAS))
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008
+
+
+def test_the_approach_line_starts_at_most_a_standoff_before_the_goal() -> None:
+    """A hook turned 60° off the normal: the nearest point of the unbounded line through the
+    goal lies far aside (twin seed 96: out of the camera's view); with a standoff the tip goes
+    straight to the point that far up the line, then along it."""
+    from skills.approach import waypoint_on_line
+
+    goal = np.array([0.0, 0.0, 0.1])
+    axis = np.array([np.sin(np.radians(60.0)), 0.0, np.cos(np.radians(60.0))])  # into the goal
+    tip = np.array([0.0, 0.0, 0.06])  # 40 mm above the goal, straight over it
+    unbounded = waypoint_on_line(tip, goal, axis, 0.001)
+    assert np.linalg.norm(unbounded[:2] - goal[:2]) > 0.015  # 17 mm aside
+    bounded = waypoint_on_line(tip, goal, axis, 0.001, standoff=0.01)
+    assert np.allclose(bounded, goal - 0.01 * axis)
+    # on the line within the standoff, the next waypoint is the goal: the last stretch is along it
+    assert np.allclose(waypoint_on_line(goal - 0.006 * axis, goal, axis, 0.001, 0.01), goal)
+    # a standoff longer than the way back changes nothing
+    assert np.allclose(waypoint_on_line(tip, goal, axis, 0.001, standoff=1.0), unbounded)
+
+
+def test_approach_with_a_standoff_reaches_its_goal_along_the_axis() -> None:
+    rig = run(rig_with(one_skill_tree("approach", {**GRASP, "standoff": "3 mm"})))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008
