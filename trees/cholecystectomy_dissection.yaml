@@ -73,14 +73,16 @@ root:
                     child:
                       skill: align
                       name: align_hook
-                      # Orthogonal to the surface, the shaft leaned 35 deg back from the
-                      # camera's line of sight: seen down its shaft the PCH hides every keypoint
-                      # but the hook's tip (skills/align.py, "lean"). `view_tilt: 40 deg` turns
-                      # the hook to where the camera sees the most of it: 10 of 11 oracle runs
-                      # on seeds 85-95 finished (6 with the lean, before), but the builtin keypoint network, trained
-                      # on lean-35 task frames, loses the turned hook (builtin seed 96: no track
-                      # from the start): off until that network is retrained (docs/status.md).
-                      params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg, lean: 35 deg}
+                      # Orthogonal to the surface, turned by up to 40 deg to where the camera
+                      # sees the most of the hook's keypoints along the boundary: seen down its
+                      # shaft the PCH hides every keypoint but the hook's tip (skills/align.py,
+                      # "view_tilt"; oracle seed 90 with a fixed 35 deg lean lost the hook's
+                      # track in every round; oracle 85-95: 10 of 11 finished, 6 with the
+                      # lean). The builtin keypoint network is trained on wrist-bent renders
+                      # and this tree's task frames (docs/perception-keypoints.md). Without a
+                      # keypoint model, the 35 deg lean.
+                      params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg,
+                               lean: 35 deg, view_tilt: 40 deg}
                 # Where the gallbladder is attached, once it is tensioned and before the first
                 # energy: the dissection map (skills/dissection_map.py) tells the rounds what
                 # is left to cut and `separated` when nothing is. Not before the pull: the

@@ -79,15 +79,16 @@ def test_held_out_frames_see_the_tip_anchors(pixel_figures: dict[str, dict[str, 
 
 
 #: keypoints the held-out frames see at least MIN_SEEN times (the others — FBF Head, PCH
-#: StartHook, CentralHook and TipHook — are hidden by the tool itself in almost every pose)
+#: StartHook, CentralHook and, since the renders bend the wrists (2026-12-22), RightScrewBottom
+#: — are hidden by the tool itself in almost every pose; the bent wrists show TipHook)
 SCORED = ("fbf.Edge", "fbf.Center", "fbf.TipLeft", "fbf.TipRight", "pch.LeftScrewBottom",
-          "pch.LeftScrewTop", "pch.CentralScrew", "pch.RightScrewTop", "pch.RightScrewBottom")
+          "pch.LeftScrewTop", "pch.CentralScrew", "pch.TipHook", "pch.RightScrewTop")
 
 _BOTTOM_SCREWS = pytest.mark.xfail(strict=True, reason=(
-    "measured median 3.76 px (LeftScrewBottom, 6 of 8 seen detected) and 3.71 px "
-    "(RightScrewBottom, 5 of 7) on seeds 0-7 with the renders + task-frames weights "
-    "(2026-12-17; renders only: 3.52 / 3.69 px); validation 3.74 / 4.98 px; the bottom screws "
-    "are seen in 26-28 % of the rendered training frames, the top screws in 55-57 %"))
+    "measured median 8.18 px (LeftScrewBottom, 5 of 7 seen detected) on seeds 0-7 with the "
+    "wrist-bent renders + view_tilt task frames weights (2026-12-22; the weights before on the "
+    "same frames: 9.20 px); validation 6.37 px; the bottom screws are seen in about a quarter "
+    "of the rendered training frames, the top screws in more than half"))
 
 
 @pytest.mark.parametrize("key", [
@@ -115,10 +116,11 @@ def test_seen_keypoints_are_detected(pixel_figures: dict[str, dict[str, float]])
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured 27 of 270 unseen keypoints reported (0.100; validation 0.118) at the shipped "
-    "threshold 0.3 with the renders + task-frames weights (2026-12-17; renders only: 28 of "
-    "272, 0.103), keypoints the twin's depth test hides; for the renders-only weights "
-    "threshold 0.45 gave 0.026 but recall 0.80 and lost the FBF and PCH anchors on seed 1"))
+    "measured 33 of 262 unseen keypoints reported (0.126; validation 0.143) at the shipped "
+    "threshold 0.3 with the wrist-bent renders + view_tilt task frames weights (2026-12-22; "
+    "the weights before on the same frames: 0.125), keypoints the twin's depth test hides; "
+    "for the renders-only weights threshold 0.45 gave 0.026 but recall 0.80 and lost the FBF "
+    "and PCH anchors on seed 1"))
 def test_unseen_keypoints_are_not_invented(pixel_figures: dict[str, dict[str, float]]) -> None:
     unseen = sum(row["unseen"] for row in pixel_figures.values())
     false = sum(row["false"] for row in pixel_figures.values())

@@ -78,10 +78,10 @@ def tip_errors(builtin_keypoints: BuiltinKeypoints) -> dict[int, dict[str, list[
 
 
 _SEED1_PCH = pytest.mark.xfail(strict=True, reason=(
-    "measured 4.28 mm on seed 1 (seeds 2, 3: 0.22, 0.18 mm) with the renders + task-frames "
-    "weights (2026-12-17); renders only: 4.36 mm (0.14, 0.27), where the PCH CentralScrew "
-    "was detected 3.0 px from the truth with a weak peak (0.33) and lifted there the window "
-    "median was 4.4 mm from the true site"))
+    "measured on seed 1: no PCH tip tracked (seeds 2, 3: 0.27, 0.14 mm) with the wrist-bent "
+    "renders + view_tilt task frames weights (2026-12-22), and none with the weights before "
+    "on today's twin (4.28 mm on 2026-12-17, where the CentralScrew was detected 3.0 px from "
+    "the truth with a weak peak and lifted 4.4 mm from the true site)"))
 
 
 @pytest.mark.parametrize(("seed", "tool"), [
