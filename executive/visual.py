@@ -156,8 +156,7 @@ class VisualCorrection:
 
     A keypoint whose sample lay further than ``max_spread`` from a Scene's consensus is
     *suspect*: it gives no sample until a consensus finds it agreeing again or its track is
-    lost or new, or until two or more suspects agree and outnumber the trusted samples. Without
-    that memory a keypoint outvoted while others were seen is believed
+    lost or new. Without that memory a keypoint outvoted while others were seen is believed
     as soon as it is the only one: builtin seed 71 lifted a PCH screw 7 mm off for two
     seconds, outvoted beside the TipHook, and when the TipHook coasted the screw alone put the
     hook 8.4 mm from its kinematics and the vision/kinematics monitor faulted the run. A true
@@ -261,7 +260,6 @@ class VisualCorrection:
                     witnesses.append(sample)
                 else:
                     samples[name] = sample
-        self._readmit_agreeing_suspects(samples)
         lone = [name for name in samples if name not in self.suspect]
         if len(lone) == 1 and any(np.linalg.norm(samples[lone[0]] - witness) > self.witness_gate
                                   for witness in witnesses):
@@ -281,25 +279,6 @@ class VisualCorrection:
                 else:
                     self.suspect.discard(name)
         return residual
-
-    def _readmit_agreeing_suspects(self, samples: Mapping[str, FloatArray]) -> None:
-        """Suspects that agree among themselves and outnumber the trusted samples are trusted
-        again: two or more keypoints misread alike is a true shift, not a misreading.
-
-        Builtin seed 109 (eighth session): while ``align`` turned the hook, three screws and
-        the anchor were outvoted for a moment and stayed suspect, each lifted within a
-        millimetre of its site; the TipHook, lifted 7 mm off on the tissue behind the hook's
-        thin tip, was the only trusted sample, and alone put the hook 8.9 mm from its
-        kinematics: the vision/kinematics monitor faulted the run before its first round.
-        """
-        doubted = {name: sample for name, sample in samples.items() if name in self.suspect}
-        if len(doubted) < 2:
-            return
-        median = np.median(np.asarray(list(doubted.values())), axis=0)
-        agree = [name for name, sample in doubted.items()
-                 if np.linalg.norm(sample - median) <= self.max_spread]
-        if len(agree) >= 2 and len(agree) > len(samples) - len(doubted):
-            self.suspect.difference_update(agree)
 
     def _point_at(self, stamp: float, offset: FloatArray) -> FloatArray | None:
         """Where the kinematics put the tool-frame point ``offset`` at ``stamp`` (linearly

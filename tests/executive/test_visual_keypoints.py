@@ -303,38 +303,3 @@ def test_a_true_shift_moves_the_witness_too_and_reaches_the_monitor() -> None:
     assert c.last_residual is not None
     assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
     assert c.suspect == set()
-
-
-def test_suspects_that_agree_and_outnumber_a_lone_trusted_keypoint_are_the_consensus() -> None:
-    """Builtin seed 109: the screws were outvoted for a moment while the hook turned and stayed
-    suspect; when they read right again beside a TipHook lifted 7 mm off, that TipHook alone
-    put the hook 8.9 mm from its kinematics and the monitor faulted the run."""
-    c, driver = converged()
-    driver.stamp = 3.0
-    c.update(scene(3.0, {"CentralScrew": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED,
-                         "CentralHook": TrackState.CONFIRMED,
-                         "LeftScrewTop": TrackState.CONFIRMED,
-                         "RightScrewTop": TrackState.CONFIRMED},
-                   misread=dict.fromkeys(("LeftScrewTop", "RightScrewTop"), SCREW_MISREAD)))
-    assert c.suspect == {"LeftScrewTop", "RightScrewTop"}
-    driver.stamp = 3.1
-    turned = {"CentralScrew": TrackState.COASTING, "TipHook": TrackState.CONFIRMED,
-              "CentralHook": TrackState.COASTING, "LeftScrewTop": TrackState.CONFIRMED,
-              "RightScrewTop": TrackState.CONFIRMED}
-    c.update(scene(3.1, turned, misread={"TipHook": SCREW_MISREAD}))
-    assert c.last_residual is not None
-    assert np.allclose(c.last_residual, BIAS, atol=1e-9), "the two screws, not the TipHook"
-    assert c.suspect == {"TipHook"}
-
-
-def test_one_suspect_against_one_trusted_keypoint_stays_suspect() -> None:
-    c, driver = converged()
-    both = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
-    driver.stamp = 3.0
-    c.update(scene(3.0, both, misread={"LeftScrewTop": SCREW_MISREAD}))
-    assert c.suspect == {"LeftScrewTop"}
-    driver.stamp = 3.1
-    c.update(scene(3.1, both, misread={"LeftScrewTop": SCREW_MISREAD}))
-    assert c.suspect == {"LeftScrewTop"}
-    assert c.last_residual is not None
-    assert np.allclose(c.last_residual, BIAS, atol=1e-9)
