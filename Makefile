@@ -11,8 +11,8 @@ RUN_OUT ?= runs/latest
 # `surgex run` exits 0 only when the dissection succeeds; `make run` reports how it ended and
 # where its audit log and metrics are, and fails only when the run could not be made at all
 # (exit status 2 and up, or no summary written: bad arguments, a crash). On seed 30 the
-# builtin run separates the gallbladder in 6 passes (sixth and seventh sessions,
-# docs/status.md); other seeds still fail, and the report says so.
+# builtin run separates the gallbladder in 7 passes (eighth session, the hook turned by
+# view_tilt; docs/status.md); other seeds still fail, and the report says so.
 RUN_TREE ?= trees/cholecystectomy_dissection.yaml
 RUN_SEED ?= 30
 RUN_PERCEPTION ?= builtin

@@ -170,7 +170,9 @@ def test_the_endoscope_frames_the_whole_gallbladder_at_rest() -> None:
         local = (anatomy.points - anatomy.camera_position) @ anatomy.camera_rotation
         u = cam.width / 2.0 + f * local[:, 0] / local[:, 2]
         v = cam.height / 2.0 + f * local[:, 1] / local[:, 2]
-        assert u.min() >= margin_u - 1e-6 and u.max() <= cam.width - margin_u + 1e-6, seed
-        assert v.min() >= margin_v - 1e-6 and v.max() <= cam.height - margin_v + 1e-6, seed
+        assert u.min() >= margin_u - 1e-6, seed
+        assert u.max() <= cam.width - margin_u + 1e-6, seed
+        assert v.min() >= margin_v - 1e-6, seed
+        assert v.max() <= cam.height - margin_v + 1e-6, seed
         distance = float(np.median(local[:, 2]))
         assert 0.07 <= distance <= cam.working_distance.high + 0.01, (seed, distance)
