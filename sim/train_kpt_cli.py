@@ -166,6 +166,7 @@ def _bend_wrists(backend: SimBackend, rng: np.random.Generator) -> None:
 
     world = backend.world
     for tool, arm in (("fbf", world.fbf), ("pch", world.pch)):
+        # Three draws per tool whether it bends or not: each frame's draws stay where they are.
         bend = rng.random() < WRIST_BEND_PROBABILITY
         angle = rng.uniform(0.0, MAX_WRIST_BEND)
         direction = rng.uniform(-math.pi, math.pi)
