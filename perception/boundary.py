@@ -498,8 +498,10 @@ def _extract(
     region = sample_xyz[between]
     frame: SurfaceFrame | None = None
     grasp: FloatArray | None = None
+    # With the skeleton hidden (noted above) there is neither: the frame's origin and the
+    # grasp line start on it.
     if skeleton_hidden:
-        pass  # noted above: the frame's origin and the grasp line start on the skeleton
+        frame = None
     elif region.shape[0] < params.min_frame_points:
         notes.append(
             f"too few cloud points between skeleton and boundary for a frame "

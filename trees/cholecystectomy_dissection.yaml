@@ -77,8 +77,8 @@ root:
                       # sees the most of the hook's keypoints along the boundary: seen down its
                       # shaft the PCH hides every keypoint but the hook's tip (skills/align.py,
                       # "view_tilt"; oracle seed 90 with a fixed 35 deg lean lost the hook's
-                      # track in every round; oracle 85-95: 10 of 11 finished, 6 with the
-                      # lean). The builtin keypoint network is trained on wrist-bent renders
+                      # track in every round; oracle 85-95: 9 of 11 finish, 6 with the lean,
+                      # docs/status.md). The builtin keypoint network is trained on wrist-bent renders
                       # and this tree's task frames (docs/perception-keypoints.md). Without a
                       # keypoint model, the 35 deg lean.
                       params: {arm: psm1, role: dissect, max_rate: 15 deg/s, tolerance: 2 deg,

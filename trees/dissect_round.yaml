@@ -76,7 +76,7 @@ root:
                 params:
                   arm: psm1
                   target: boundary_start
-                  along: "+z"               # down the shaft: the PCH is orthogonal to the surface
+                  along: "+z"               # down the shaft (aligned, turned by view_tilt)
                   offset: 0 mm
                   # The last 10 mm along the shaft, straight to their start before: the hook
                   # turned by align's view_tilt points its shaft up to 60 deg off the normal,
