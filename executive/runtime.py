@@ -26,12 +26,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numpy.typing as npt
+
 from executive.blackboard import SCENE_KEY, Blackboard
 from executive.clock import Clock
 from executive.errors import CommandInhibited
 from executive.events import EventSink, NullSink
 from executive.supervisor import RunState, Supervisor
-from perception.scene import Scene, SceneSource
+from perception.scene import BoundaryPriorSink, Scene, SceneSource
 
 if TYPE_CHECKING:
     import py_trees
@@ -205,6 +207,14 @@ class Runtime:
     def scene(self) -> Scene | None:
         value = self.blackboard.read(SCENE_KEY)
         return value if isinstance(value, Scene) else None
+
+    def set_boundary_prior(self, points: npt.ArrayLike | None) -> bool:
+        """Tell perception where the boundary is attached (:class:`BoundaryPriorSink`), for
+        the frames it processes from now on; ``False`` when the source takes no such advice."""
+        if not isinstance(self.perception, BoundaryPriorSink):
+            return False
+        self.perception.set_boundary_prior(points)
+        return True
 
 
 def _is_within(node: py_trees.behaviour.Behaviour, branch: py_trees.behaviour.Behaviour) -> bool:

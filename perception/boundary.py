@@ -65,6 +65,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
 from skimage.morphology import skeletonize
 
 from perception.scene import BoolArray, FloatArray, SurfaceFrame
@@ -177,6 +178,15 @@ class BoundaryParams(BaseModel):
         description="with liver_bed_ends=trim, the boundary spans the stretches beside liver at "
         "least this long (m); shorter ones beyond the bed are the free edge around a tip",
     )
+    prior_radius: float = Field(
+        0.005, ge=0.0,
+        description="a contact point within this of the prior (where the executive knows the "
+        "boundary was attached and not yet cut) supports it, m; the side and the piece between "
+        "end corners are then the ones the prior supports most (0: the prior is ignored)",
+    )
+    prior_min_points: int = Field(
+        5, ge=1, description="the prior decides only where this many contact points support it",
+    )
 
 
 @dataclass(frozen=True)
@@ -198,6 +208,8 @@ class BoundaryResult:
         occluded_points: contour pixels hidden by an instrument (neither boundary nor free).
         bed_trimmed_points: boundary points beside liver bed at the interface's ends, dropped
             (``BoundaryParams.liver_bed_ends``).
+        prior_points: finite points of the prior the extractor was given (0: none).
+        prior_support: of the boundary's points, those within ``prior_radius`` of the prior.
         cloud_valid_fraction: fraction of (sampled) gallbladder pixels with a finite point.
         quality: OK, DEGRADED (see ``notes``) or NONE (see ``error``).
         error: why there is no boundary, or ``None``.
@@ -217,6 +229,8 @@ class BoundaryResult:
     adjacent_points: int = 0
     occluded_points: int = 0
     bed_trimmed_points: int = 0
+    prior_points: int = 0
+    prior_support: int = 0
     cloud_valid_fraction: float = 0.0
     quality: BoundaryQuality = BoundaryQuality.NONE
     error: str | None = None
@@ -253,10 +267,22 @@ def extract_boundary(
     params: BoundaryParams | None = None,
     *,
     instruments: npt.ArrayLike | None = None,
+    prior: npt.ArrayLike | None = None,
 ) -> BoundaryResult:
-    """Boundary extraction with crop and downsampled skeleton (the production path)."""
+    """Boundary extraction with crop and downsampled skeleton (the production path).
+
+    ``prior``: (K, 3) points in the cloud's frame where the caller knows the boundary was
+    attached and is not yet cut (the executive's dissection map, ``skills.dissection_map``).
+    The paper's rules pick the side of the skeleton with more liver contact and, here, the
+    longest piece between the interface's end corners; once part of the interface is cut, the
+    freed sac lies on the liver along its other edge too, and that edge can win (twin seeds 97
+    and 113 with the builtin masks: attachments held on the side the dissection map covered
+    while every Scene showed the free far edge as the boundary, 40 rounds without a cut). With
+    a prior, the side and the piece are those with the most contact points within
+    ``prior_radius`` of it, where at least ``prior_min_points`` are; otherwise the paper's.
+    """
     return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(),
-                    instruments, fast=True)
+                    instruments, fast=True, prior=prior)
 
 
 def extract_boundary_naive(
@@ -267,10 +293,11 @@ def extract_boundary_naive(
     params: BoundaryParams | None = None,
     *,
     instruments: npt.ArrayLike | None = None,
+    prior: npt.ArrayLike | None = None,
 ) -> BoundaryResult:
     """The same pipeline with a full-frame Lee skeleton, no crop, no downsampling (baseline)."""
     return _extract(gallbladder, liver, liver_bed, cloud, params or BoundaryParams(),
-                    instruments, fast=False)
+                    instruments, fast=False, prior=prior)
 
 
 # --------------------------------------------------------------------------------------------
@@ -301,10 +328,14 @@ def _extract(
     instruments: npt.ArrayLike | None,
     *,
     fast: bool,
+    prior: npt.ArrayLike | None = None,
 ) -> BoundaryResult:
     cloud = np.asarray(cloud_in)
     if cloud.ndim != 3 or cloud.shape[2] != 3 or not np.issubdtype(cloud.dtype, np.floating):
         return BoundaryResult(error=f"cloud must be a float H×W×3 array, got {cloud.shape}")
+    prior_points = _prior_points(prior)
+    if isinstance(prior_points, str):
+        return BoundaryResult(error=prior_points)
     shape = (int(cloud.shape[0]), int(cloud.shape[1]))
     masks: list[BoolArray] = []
     for name, value in (("gallbladder", gallbladder), ("liver", liver), ("liver_bed", liver_bed),
@@ -391,6 +422,7 @@ def _extract(
         skeleton_pixels=skeleton_pixels,
         contour_points=int(contour.shape[0]),
         cloud_valid_fraction=valid_fraction,
+        prior_points=int(prior_points.shape[0]),
     )
     metres_per_px = _metres_per_pixel(contour, contour_xyz, contour_valid, skeleton_points,
                                       skeleton_pixels)
@@ -438,8 +470,24 @@ def _extract(
             f"{100.0 * n_hidden / contour.shape[0]:.0f} % of the gallbladder contour is occluded "
             "by instruments (counted as neither boundary nor free edge)"
         )
+    # Contour points the prior supports (None: no prior, or it is ignored).
+    supported = _supported(contour_xyz, contour_valid, prior_points, params.prior_radius)
     if params.side == "auto":
         side: Literal["right", "left"] = "right" if contact["right"] >= contact["left"] else "left"
+        if supported is not None:
+            support = {name: sum(int(supported[run].sum()) for run, s in zip(runs, run_side,
+                                                                               strict=True)
+                                 if s == name)
+                       for name in ("right", "left")}
+            best: Literal["right", "left"] = ("right" if support["right"] >= support["left"]
+                                             else "left")
+            if support[best] >= params.prior_min_points and best != side:
+                notes.append(
+                    f"kept the {best} side, where the prior lies ({support[best]} vs "
+                    f"{support[side]} contact points within {params.prior_radius * 1e3:.1f} mm "
+                    f"of it), not the {side} side with more contact ({contact[side]} vs "
+                    f"{contact[best]} px)")
+                side = best
     else:
         side = params.side
     other = contact["left" if side == "right" else "right"]
@@ -454,7 +502,8 @@ def _extract(
 
     # 6. Clockwise order starting after the largest gap.
     kept = _start_after_largest_gap(kept, visible_before)
-    kept = _between_end_corners(kept, contour, metres_per_px, params)
+    kept = _between_end_corners(kept, contour, metres_per_px, params,
+                                None if supported is None else supported[kept])
     kept, n_bed = _trim_bed_ends(kept, on_bed, contour, metres_per_px,
                                  params.min_attached_run)
     if kept.size == 0:
@@ -470,6 +519,7 @@ def _extract(
     partial = replace(
         partial, boundary_points=boundary_points, boundary_pixels=boundary_pixels, side=side,
         bed_trimmed_points=n_bed,
+        prior_support=0 if supported is None else int(supported[kept].sum()),
     )
     if boundary_points.shape[0] < params.min_boundary_points:
         notes.append(
@@ -996,8 +1046,34 @@ def _start_after_largest_gap(indices: IntArray, visible_before: IntArray) -> Int
     return np.asarray(_ahead(indices, start), dtype=np.int64)
 
 
+def _prior_points(prior: npt.ArrayLike | None) -> FloatArray | str:
+    """The finite rows of a prior, (K, 3) (none for ``None``), or what is wrong with it."""
+    try:
+        points = np.asarray(np.zeros((0, 3)) if prior is None else prior, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        return f"boundary prior is not an array of numbers: {exc}"
+    if points.ndim != 2 or points.shape[1] != 3:
+        return f"boundary prior must have shape (K, 3), got {points.shape}"
+    return np.asarray(points[np.all(np.isfinite(points), axis=1)], dtype=np.float64)
+
+
+def _supported(contour_xyz: FloatArray, contour_valid: BoolArray, prior: FloatArray,
+               radius: float) -> BoolArray | None:
+    """Per contour point, whether a prior point lies within ``radius`` of it in 3D; ``None``
+    without a prior (or with ``radius`` 0: the prior is ignored)."""
+    if prior.shape[0] == 0 or radius <= 0.0:
+        return None
+    out = np.zeros(contour_xyz.shape[0], dtype=bool)
+    if contour_valid.any():
+        distance, _ = cKDTree(prior).query(contour_xyz[contour_valid], k=1,
+                                           distance_upper_bound=radius)
+        out[contour_valid] = np.isfinite(distance)
+    return out
+
+
 def _between_end_corners(
-    kept: IntArray, contour: IntArray, metres_per_px: float, params: BoundaryParams
+    kept: IntArray, contour: IntArray, metres_per_px: float, params: BoundaryParams,
+    support: BoolArray | None = None,
 ) -> IntArray:
     """The stretch of the ordered boundary between its corners (the interface's ends).
 
@@ -1008,8 +1084,9 @@ def _between_end_corners(
     turning of the contour, measured between chords of ``end_corner_chord`` on each side, peaks
     there. The run is cut at every peak above ``end_corner_deg`` that has a full chord on both
     sides and more than 1.5 chords of run beyond it (a run that merely ends on a rounded tip
-    has no such peak), and the longest piece
-    (in the image) is kept.
+    has no such peak), and the longest piece (in the image) is kept — or, with ``support``
+    (per point of ``kept``, whether the prior supports it), the piece with the most supported
+    points, where one has at least ``prior_min_points``.
 
     Only a *convex* peak is an end: the outline goes on round the organ there. Where the
     forceps' pull folds the sac, the attached edge has a notch — a concave turn followed,
@@ -1061,7 +1138,13 @@ def _between_end_corners(
         if not apexes:
             return kept
     cuts = [0, *apexes, kept.size - 1]
-    a0, b0 = max(pairwise(cuts), key=lambda ab: s[ab[1]] - s[ab[0]])
+    pieces = list(pairwise(cuts))
+    a0, b0 = max(pieces, key=lambda ab: s[ab[1]] - s[ab[0]])
+    if support is not None:
+        # The piece where the attachments not yet cut lie, even if it is the shorter one.
+        a1, b1 = max(pieces, key=lambda ab: int(support[ab[0]:ab[1] + 1].sum()))
+        if int(support[a1:b1 + 1].sum()) >= params.prior_min_points:
+            a0, b0 = a1, b1
     return kept[a0 : b0 + 1]
 
 

@@ -267,6 +267,11 @@ class SceneQuality:
     #: fraction of the gallbladder's contour hidden by instruments: a boundary missing from a
     #: Scene with much of it hidden may be hidden, not gone
     occluded_contour_fraction: float = 0.0
+    #: points of the boundary prior the extractor was given (:class:`BoundaryPriorSink`; 0:
+    #: none), and how many of the boundary's points it supported: a boundary chosen by the
+    #: prior says so here and in the Scene's errors
+    boundary_prior_points: int = 0
+    boundary_prior_support: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mask_confidence", MappingProxyType(dict(self.mask_confidence)))
@@ -378,4 +383,21 @@ class SceneSource(Protocol):
 
     def latest(self) -> Scene | None:
         """The newest complete Scene, or ``None`` before the first one."""
+        ...
+
+
+@runtime_checkable
+class BoundaryPriorSink(Protocol):
+    """A Scene source that takes advice on where the boundary is attached.
+
+    The executive knows what a single frame cannot: where the boundary was attached before any
+    energy and where energy has been since (``skills.dissection_map``). The boundary extractor
+    uses such points to choose between the stretches of contact a frame shows
+    (:func:`perception.boundary.extract_boundary`, ``prior``). Sources that do not implement
+    this protocol (scripted Scenes, a remote perception node) simply go without.
+    """
+
+    def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:
+        """(K, 3) points in the Scene's camera frame, metres, for the next frames; ``None``
+        or an empty array: none."""
         ...

@@ -51,6 +51,7 @@ from typing import Annotated, Any, ClassVar, Literal, Protocol, cast
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from perception.boundary import BoundaryParams, BoundaryQuality, BoundaryResult, extract_boundary
@@ -427,6 +428,9 @@ class PerceptionPipeline:
         self.trackers = {i.value: InstrumentTracker(i, self.tracking_params) for i in Instrument}
         self.boundary_memory = BoundaryMemory(boundary_memory)
         self._rays: FloatArray | None = None
+        #: where the executive says the boundary is attached (BoundaryPriorSink); replaced, never
+        #: mutated, so a frame in flight on the service's thread keeps the one it started with
+        self._boundary_prior: FloatArray = np.zeros((0, 3))
         self.last_report: FrameReport | None = None
         #: exceptions raised inside backends and stages, turned into Scene errors
         self.exceptions = 0
@@ -446,6 +450,14 @@ class PerceptionPipeline:
             boundary_memory=config.boundary_memory,
             max_frame_age=config.max_frame_age,
         )
+
+    def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:
+        """Advice for the boundary extractor (:class:`perception.scene.BoundaryPriorSink`)."""
+        prior = np.zeros((0, 3)) if points is None else np.array(points, dtype=np.float64)
+        if prior.ndim != 2 or prior.shape[1] != 3:
+            raise ValueError(f"boundary prior must have shape (K, 3), got {prior.shape}")
+        prior.flags.writeable = False
+        self._boundary_prior = prior
 
     def reset_tracks(self) -> None:
         self.trackers = {i.value: InstrumentTracker(i, self.tracking_params) for i in Instrument}
@@ -527,6 +539,8 @@ class PerceptionPipeline:
                     if boundary is not None and boundary.contour_points else 0.0)
         quality = SceneQuality(
             occluded_contour_fraction=float(occluded),
+            boundary_prior_points=boundary.prior_points if boundary is not None else 0,
+            boundary_prior_support=measured.prior_support if measured is not None else 0,
             carried_boundary_points=merged.carried,
             boundary_points=measured.boundary_count if measured is not None else 0,
             skeleton_points=boundary.skeleton_count if boundary is not None else 0,
@@ -617,10 +631,14 @@ class PerceptionPipeline:
             errors.append(f"boundary: not computed, no {' and no '.join(missing)}")
             return None
         result = extract_boundary(gallbladder, liver, masks.get(TissueClass.LIVER_BED.value),
-                                  cloud, self.boundary_params, instruments=occluders)
+                                  cloud, self.boundary_params, instruments=occluders,
+                                  prior=self._boundary_prior)
         if result.error is not None:
             errors.append(f"boundary: {result.error}")
         else:
+            chosen = "; ".join(n for n in result.notes if "the prior lies" in n)
+            if chosen:
+                errors.append(f"boundary: {chosen}")
             if result.quality is BoundaryQuality.DEGRADED and result.occluded_points:
                 hidden = "; ".join(n for n in result.notes if "occluded" in n)
                 errors.append(f"boundary: degraded, {hidden}")
@@ -789,6 +807,11 @@ class PerceptionService:
                 self.step()
                 self._schedule(now)
         return self._latest
+
+    def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:
+        """:class:`perception.scene.BoundaryPriorSink`: advice for the frames processed from
+        now on (the pipeline's :meth:`PerceptionPipeline.set_boundary_prior`)."""
+        self.pipeline.set_boundary_prior(points)
 
     def _schedule(self, now: float) -> None:
         if self.period == 0.0:

@@ -24,6 +24,7 @@ import numpy as np
 
 from executive.config import RunConfig, load_run_config
 from executive.session import Session
+from skills.dissection_map import DissectedParams, dissection_of, look_up, uncut_mask
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,6 +59,15 @@ def main() -> None:
     firm = world.anatomy.firm
     held = np.flatnonzero(truth.attached)
 
+    # The dissection map as the tree's `separated` reads it (its default parameters): where the
+    # boundary was attached and energy has not been, and what the last Scene shows there.
+    dissection = dissection_of(session.runtime)
+    map_params = DissectedParams()
+    uncut = (np.zeros((0, 3)) if dissection is None else
+             dissection.attached[uncut_mask(dissection, map_params)])
+    view = (None if dissection is None or scene is None else
+            look_up(scene, dissection, map_params))
+
     frame = camera.capture(depth=False, labels=True, keypoints=False)
     image = cv2.cvtColor(np.ascontiguousarray(frame.left), cv2.COLOR_RGB2BGR)
     bed = frame.labels == 3
@@ -65,6 +75,8 @@ def main() -> None:
     pixels = np.asarray(camera.project(boundary)).reshape(-1, 2) if boundary.shape[0] else []
     for u, v in pixels:
         cv2.circle(image, (round(u), round(v)), 1, (160, 40, 160), -1)
+    for u, v in (np.asarray(camera.project(uncut)).reshape(-1, 2) if uncut.shape[0] else []):
+        cv2.circle(image, (round(u), round(v)), 1, (255, 255, 0), -1)  # cyan: uncut map
     for k, location in enumerate(attachments):
         u, v = np.asarray(camera.project(world_to_camera.apply(location))).reshape(-1)[:2]
         colour = (0, 0, 255) if truth.attached[k] else (0, 200, 0)
@@ -83,11 +95,33 @@ def main() -> None:
         print(f"attachment {k} of {len(firm)} holds ({'firm' if firm[k] else 'link'}): "
               f"{np.linalg.norm(attachments[k] - jaws) * 1e3:.1f} mm from the jaws, "
               f"{np.linalg.norm(attachments[k] - hook) * 1e3:.1f} mm from the hook, "
-              f"{nearest:.1f} mm from the nearest boundary point")
+              f"{nearest:.1f} mm from the nearest boundary point, "
+              f"{_nearest_mm(uncut, in_camera):.1f} mm from the nearest uncut map point")
+    if dissection is not None:
+        print(f"map: {dissection.attached.shape[0]} attached points, {uncut.shape[0]} uncut, "
+              f"{dissection.cut.shape[0]} trace points")
+        if view is not None:
+            seen = view.uncut & ~view.hidden
+            print(f"last Scene at the uncut map points: {int((seen & view.tissue).sum())} under "
+                  f"gallbladder, {int((seen & ~view.tissue).sum())} bare, "
+                  f"{int((view.uncut & view.hidden).sum())} hidden; {view.remaining} boundary "
+                  f"points may still be attached, {view.in_place} where the boundary was")
+        held_camera = world_to_camera.apply(attachments[held]) if held.size else np.zeros((0, 3))
+        far = [_nearest_mm(held_camera, q) for q in uncut]
+        if far:
+            print(f"uncut map points to the nearest holding attachment: median "
+                  f"{np.median(far):.1f} mm, max {np.max(far):.1f} mm")
     if not held.size:
         print("every attachment is cut")
     session._close()
     print(f"outcome: {session.summary['outcome']}: {session.summary.get('reason', '')}")
+
+
+def _nearest_mm(points: np.ndarray, point: np.ndarray) -> float:
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if not points.shape[0]:
+        return float("nan")
+    return float(np.min(np.linalg.norm(points - np.asarray(point).reshape(1, 3), axis=1))) * 1e3
 
 
 if __name__ == "__main__":

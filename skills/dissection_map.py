@@ -153,6 +153,26 @@ def dissection_of(runtime: Runtime) -> DissectionMap | None:
     return value if isinstance(value, DissectionMap) else None
 
 
+def boundary_prior(dissection: DissectionMap, params: DissectedParams | None = None
+                   ) -> FloatArray:
+    """The attached map's points energy has not been over: where the boundary may still be
+    attached, the advice perception's boundary extractor takes
+    (:meth:`executive.runtime.Runtime.set_boundary_prior`).
+
+    Once part of the interface is cut, the freed sac lies on the liver along its far edge too,
+    and by the paper's rule (the side with more contact) that edge became the Scene's boundary
+    while attachments held where the map's uncut points lie (twin seeds 97, 113 and 115 with
+    builtin perception: 40 passes with nothing to cut, 0.73, 0.82 and 0.91 separated).
+    """
+    return np.asarray(dissection.attached[uncut_mask(dissection, params or DissectedParams())],
+                      dtype=np.float64)
+
+
+def advise_perception(runtime: Runtime, dissection: DissectionMap) -> None:
+    """Hand :func:`boundary_prior` to the Scene source, if it takes advice."""
+    runtime.set_boundary_prior(boundary_prior(dissection))
+
+
 def remaining_mask(boundary: npt.ArrayLike, dissection: DissectionMap | None,
                    params: DissectedParams) -> BoolArray:
     """For each (finite) boundary point, whether it may still be attached.

@@ -42,7 +42,7 @@ from executive.devices.interfaces import EnergyMode
 from executive.energy import CLOCK_EPSILON, Verdict
 from executive.skill import EndReason, Skill
 from executive.tree.units import Duration
-from skills.dissection_map import DISSECTION_KEY, DissectionMap
+from skills.dissection_map import DISSECTION_KEY, DissectionMap, advise_perception
 
 _RETRYABLE = frozenset({Verdict.CONTINUOUS_CAP, Verdict.OFF_GAP})
 
@@ -126,5 +126,8 @@ class Energize(Skill[EnergizeParams]):
             return
         current = self.blackboard.read(DISSECTION_KEY)
         base = current if isinstance(current, DissectionMap) else DissectionMap()
-        self.blackboard.write(DISSECTION_KEY, base.with_cut(np.stack(self._traced)))
+        updated = base.with_cut(np.stack(self._traced))
+        self.blackboard.write(DISSECTION_KEY, updated)
         self._traced = []
+        if updated.mapped:
+            advise_perception(self.runtime, updated)

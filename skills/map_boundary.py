@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from executive.skill import Skill
 from executive.tree.units import Duration
-from skills.dissection_map import DISSECTION_KEY, DissectionMap
+from skills.dissection_map import DISSECTION_KEY, DissectionMap, advise_perception
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
     SceneCounter,
@@ -89,6 +89,7 @@ class MapBoundary(Skill[MapBoundaryParams]):
         whole = ends is not None and ends >= self.params.edge_margin
         updated = base.with_attached(np.vstack(self._pooled), interface_in_view=whole)
         self.blackboard.write(DISSECTION_KEY, updated)
+        advise_perception(self.runtime, updated)
         view = ("the interface's ends unknown" if ends is None
                 else f"the interface's ends {ends:.0f} px inside the image")
         return self.succeed(f"mapped {updated.attached.shape[0]} attached boundary points "

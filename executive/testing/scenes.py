@@ -178,6 +178,10 @@ class ScriptedPerception:
 
     An injected Scene (:meth:`push`, :meth:`serve_empty`, :meth:`serve_nan_cloud`,
     :meth:`go_stale`) overrides the script until :meth:`resume`.
+
+    It takes the executive's advice on where the boundary is attached
+    (:class:`~perception.scene.BoundaryPriorSink`) and records it in :attr:`boundary_priors`,
+    so a test can check what a skill told perception; the script is not changed by it.
     """
 
     def __init__(
@@ -196,6 +200,8 @@ class ScriptedPerception:
         self._override: Scene | None = None
         #: How many times :meth:`latest` was called.
         self.calls = 0
+        #: Every boundary prior set, as (clock time, (K, 3) points), oldest first.
+        self.boundary_priors: list[tuple[float, FloatArray]] = []
 
     def latest(self) -> Scene | None:
         with self._lock:
@@ -203,6 +209,14 @@ class ScriptedPerception:
             if self._override is not None:
                 return self._override
             return self._scripted(self._clock.now())
+
+    def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:
+        """Record the advice (:class:`~perception.scene.BoundaryPriorSink`)."""
+        prior = np.zeros((0, 3)) if points is None else np.array(points, dtype=np.float64)
+        if prior.ndim != 2 or prior.shape[1] != 3:
+            raise ValueError(f"boundary prior must have shape (K, 3), got {prior.shape}")
+        with self._lock:
+            self.boundary_priors.append((self._clock.now(), prior))
 
     def push(self, scene: Scene) -> None:
         """Serve ``scene`` from now on (until another injection or :meth:`resume`)."""

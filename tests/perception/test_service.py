@@ -20,6 +20,7 @@ from perception.keypoints import (
 from perception.scene import (
     KEYPOINTS,
     LABELS,
+    BoundaryPriorSink,
     Instrument,
     Scene,
     SceneSource,
@@ -138,6 +139,28 @@ def test_tracks_confirm_over_frames() -> None:
         clock.t = 0.1 * k
         scene = p.process(make_frame(clock.t, k), clock)
     assert scene.instruments["fbf"].tip_state == TrackState.CONFIRMED
+
+
+def test_the_boundary_prior_reaches_the_extractor_and_the_scene_says_so() -> None:
+    p, clock = pipeline(), Clock(1.0)
+    plain = p.process(make_frame(1.0, 1), clock)
+    assert plain.quality.boundary_prior_points == 0
+    assert plain.quality.boundary_prior_support == 0
+    service = PerceptionService(ClockedCamera(clock), p, clock, mode="lockstep")
+    assert isinstance(service, BoundaryPriorSink)
+    service.set_boundary_prior(plain.boundary_points)
+    advised = p.process(make_frame(1.0, 2), clock)
+    assert advised.quality.boundary_prior_points == plain.boundary_points.shape[0]
+    assert advised.quality.boundary_prior_support == advised.boundary_points.shape[0]
+    assert np.array_equal(advised.boundary_points, plain.boundary_points)
+    # Bad advice is refused at once, and the advice given before stays.
+    with pytest.raises(ValueError, match="shape"):
+        service.set_boundary_prior(np.zeros((3, 2)))
+    kept = p.process(make_frame(1.0, 3), clock)
+    assert kept.quality.boundary_prior_points == plain.boundary_points.shape[0]
+    service.set_boundary_prior(None)
+    cleared = p.process(make_frame(1.0, 4), clock)
+    assert cleared.quality.boundary_prior_points == 0
 
 
 def test_a_stale_frame_is_flagged() -> None:

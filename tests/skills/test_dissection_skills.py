@@ -71,6 +71,14 @@ def test_map_boundary_pools_new_scenes_into_the_attached_map() -> None:
     assert "from 3 Scenes" in end_of(rig)["detail"]
 
 
+def test_map_boundary_tells_perception_where_the_boundary_is_attached() -> None:
+    rig = run(rig_with(one_skill_tree("map_boundary", {"frames": 3}), LiveScenes(boundary_here)))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert len(rig.perception.boundary_priors) == 1  # once, with the map it wrote
+    _, prior = rig.perception.boundary_priors[0]
+    assert np.array_equal(prior, on_board(rig).attached)
+
+
 def test_map_boundary_extends_a_map_and_keeps_its_trace() -> None:
     elsewhere = BOUNDARY + [0.0, 0.02, 0.0]
     rig = with_map(rig_with(one_skill_tree("map_boundary", {"frames": 2}),
@@ -151,6 +159,29 @@ def test_energize_traces_the_hook_where_energy_was_granted() -> None:
     assert pulses >= 2
     assert 2 <= len(writes) <= pulses + 2  # per pulse and at the end, not per tick
     assert all(len(repr(a.value)) < 80 for a in writes)  # the audit log shows sizes, no arrays
+
+
+def test_energize_tells_perception_what_is_left_uncut() -> None:
+    rig = with_map(rig_with(traced_energy("1.5 s")), DissectionMap(BOUNDARY))
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    priors = rig.perception.boundary_priors
+    assert priors, "the traced energy advised perception"
+    _, last = priors[-1]
+    hook = camera_tip(rig, "psm1")
+    # The map's points the energised hook passed within the cut radius (1 mm) are cut over:
+    # no longer where the boundary may be attached.
+    near_hook = np.linalg.norm(BOUNDARY - hook, axis=1) <= 0.001
+    assert near_hook.any(), "the hook stood on the mapped boundary"
+    assert last.shape[0] == BOUNDARY.shape[0] - int(near_hook.sum())
+    assert np.all(np.linalg.norm(last - hook, axis=1) > 0.001)
+
+
+def test_energize_without_a_map_gives_no_advice() -> None:
+    rig = run(rig_with(traced_energy("1 s")))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert on_board(rig).cut.shape[0] >= 1
+    assert rig.perception.boundary_priors == []
 
 
 def test_energize_traces_nothing_when_energy_is_refused() -> None:
