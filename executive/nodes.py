@@ -304,9 +304,13 @@ class Repeat(_Decorator):
         if self.status is not Status.RUNNING:
             self.initialise()
         starting = self.passes == 0 and not self._round_open
-        if self.until is not None and starting and self.until.check(self.runtime).ok:
-            yield from self._finish(Status.SUCCESS)  # nothing to do: already true
-            return
+        if self.until is not None and starting:
+            result = self.until.check(self.runtime)
+            if result.ok:
+                # Nothing to do: already true. The values say why, for the audit log.
+                self._event("repeat.until", passes=self.passes, values=result.values)
+                yield from self._finish(Status.SUCCESS)
+                return
         if not self._round_open:
             self._round_open = True
             self.runtime.start_round(self.name)
@@ -330,6 +334,8 @@ class Repeat(_Decorator):
         if self.until is not None:
             result = self.until.check(self.runtime)
             if result.ok:
+                # What the run's end rests on (e.g. "separated"): its evidence, in the log.
+                self._event("repeat.until", passes=self.passes, values=result.values)
                 yield from self._finish(Status.SUCCESS)
                 return
             if self.passes >= self.max_repetitions:

@@ -150,6 +150,12 @@ class BoundaryParams(BaseModel):
         "end_corner_deg between chords this long on each side (clipped to the run), m; a step "
         "in the attached edge turns and turns back within it (0: no such test)",
     )
+    end_piece_along_deg: float = Field(
+        45.0, ge=0.0, lt=90.0,
+        description="a piece of contact beyond an end corner whose chord lies within this of "
+        "the skeleton's axis runs on along the organ's side (a fold's step in the attached "
+        "edge), not round its end, and stays in the boundary (0: never)",
+    )
     occluder_merge_px: int = Field(
         2, ge=0, description="gallbladder pieces this close to a shared instrument are one organ"
     )
@@ -503,7 +509,7 @@ def _extract(
     # 6. Clockwise order starting after the largest gap.
     kept = _start_after_largest_gap(kept, visible_before)
     kept = _between_end_corners(kept, contour, metres_per_px, params,
-                                None if supported is None else supported[kept])
+                                None if supported is None else supported[kept], axis_2d)
     kept, n_bed = _trim_bed_ends(kept, on_bed, contour, metres_per_px,
                                  params.min_attached_run)
     if kept.size == 0:
@@ -1073,7 +1079,7 @@ def _supported(contour_xyz: FloatArray, contour_valid: BoolArray, prior: FloatAr
 
 def _between_end_corners(
     kept: IntArray, contour: IntArray, metres_per_px: float, params: BoundaryParams,
-    support: BoolArray | None = None,
+    support: BoolArray | None = None, axis: FloatArray | None = None,
 ) -> IntArray:
     """The stretch of the ordered boundary between its corners (the interface's ends).
 
@@ -1087,6 +1093,15 @@ def _between_end_corners(
     has no such peak), and the longest piece (in the image) is kept — or, with ``support``
     (per point of ``kept``, whether the prior supports it), the piece with the most supported
     points, where one has at least ``prior_min_points``.
+
+    With the skeleton's ``axis`` (image direction), the kept piece then takes in each
+    neighbouring piece whose chord lies within ``end_piece_along_deg`` of the axis, and so on
+    outward: round an end the outline runs *across* the organ, while a piece that runs along
+    it is more of the attached side. Twin seed 110 (builtin masks, after the pull): the
+    forceps folded the sac and its attached edge stepped 2 mm outward and bent by 50° over the
+    20 mm span; the corner cut the interface in two there, the map held only the upper 24 mm,
+    and with the lower 20 mm (three attachments) outside it the run was called separated at
+    0.64. Both ends' pieces ran 80-90° off the axis.
 
     Only a *convex* peak is an end: the outline goes on round the organ there. Where the
     forceps' pull folds the sac, the attached edge has a notch — a concave turn followed,
@@ -1139,13 +1154,27 @@ def _between_end_corners(
             return kept
     cuts = [0, *apexes, kept.size - 1]
     pieces = list(pairwise(cuts))
-    a0, b0 = max(pieces, key=lambda ab: s[ab[1]] - s[ab[0]])
+    chosen = max(range(len(pieces)), key=lambda k: s[pieces[k][1]] - s[pieces[k][0]])
     if support is not None:
         # The piece where the attachments not yet cut lie, even if it is the shorter one.
-        a1, b1 = max(pieces, key=lambda ab: int(support[ab[0]:ab[1] + 1].sum()))
-        if int(support[a1:b1 + 1].sum()) >= params.prior_min_points:
-            a0, b0 = a1, b1
-    return kept[a0 : b0 + 1]
+        best = max(range(len(pieces)),
+                   key=lambda k: int(support[pieces[k][0]:pieces[k][1] + 1].sum()))
+        if int(support[pieces[best][0]:pieces[best][1] + 1].sum()) >= params.prior_min_points:
+            chosen = best
+    first = last = chosen
+    if axis is not None and params.end_piece_along_deg > 0.0:
+        along = math.cos(math.radians(params.end_piece_along_deg))
+
+        def runs_along(k: int) -> bool:
+            chord = p[pieces[k][1]] - p[pieces[k][0]]
+            length = float(np.linalg.norm(chord))
+            return length > 0.0 and abs(float(chord @ axis)) >= along * length
+
+        while first > 0 and runs_along(first - 1):
+            first -= 1
+        while last < len(pieces) - 1 and runs_along(last + 1):
+            last += 1
+    return kept[pieces[first][0] : pieces[last][1] + 1]
 
 
 def _turning_deg(p: FloatArray, s: FloatArray, i: int, chord: float,

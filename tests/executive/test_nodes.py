@@ -167,6 +167,10 @@ def test_repeat_until_stops_when_the_condition_holds() -> None:
     rig.tick_until(lambda r: r.state.terminal)
     assert rig.state is RunState.SUCCEEDED
     assert rig.runtime.round == 2
+    # What the end rests on is in the audit log: the condition's values when it held.
+    (until,) = rig.named("repeat.until")
+    assert until["passes"] == 2
+    assert until["values"] == {"key": "separated", "value": "True"}  # as the condition says it
 
 
 def test_repeat_until_gives_up_after_max_repetitions() -> None:

@@ -502,7 +502,7 @@ def test_over_the_shorter_span_of_before_the_notch_cuts_the_interface_in_two() -
     scene, gallbladder, liver, step_px = _notched_interface()
     cv = scene.centre_px[1]
     result = extract_boundary(gallbladder, liver, None, scene.cloud,
-                              BoundaryParams(end_corner_span=0.012))
+                              BoundaryParams(end_corner_span=0.012, end_piece_along_deg=0.0))
     assert result.ok, result.error
     v = result.boundary_pixels[:, 1]
     assert v.min() < cv - 100, "the upper piece and the ramp"
@@ -510,11 +510,27 @@ def test_over_the_shorter_span_of_before_the_notch_cuts_the_interface_in_two() -
 
 
 def test_without_the_span_test_a_step_cuts_the_interface_in_two() -> None:
-    """The rule the span test refines: a corner over 3 mm chords alone cuts at the step."""
+    """The rule the span test refines: a corner over 3 mm chords alone cuts at the step
+    (and the pieces beyond corners are not taken back in)."""
     scene, gallbladder, liver, _ = _stepped_interface()
     cv = scene.centre_px[1]
     result = extract_boundary(gallbladder, liver, None, scene.cloud,
-                              BoundaryParams(end_corner_span=0.0))
+                              BoundaryParams(end_corner_span=0.0, end_piece_along_deg=0.0))
     assert result.ok, result.error
     v = result.boundary_pixels[:, 1]
     assert v.min() > cv - 10 or v.max() < cv + 10, "one piece only"
+
+
+@pytest.mark.parametrize("span", [0.0, 0.012])
+def test_a_piece_beyond_a_corner_that_runs_along_the_organ_stays_boundary(span: float) -> None:
+    """Where a corner does cut the interface (no span test, or the short span at the notch),
+    the piece beyond it runs along the skeleton's axis, not across the organ's end, and is
+    taken back in: the whole interface, both pieces, to its ends (twin seed 110)."""
+    for scene, gallbladder, liver, _ in (_stepped_interface(), _notched_interface()):
+        cv = scene.centre_px[1]
+        result = extract_boundary(gallbladder, liver, None, scene.cloud,
+                                  BoundaryParams(end_corner_span=span))
+        assert result.ok, result.error
+        v = result.boundary_pixels[:, 1]
+        assert v.min() < cv - 100, "the upper piece, from its end"
+        assert v.max() > cv + 100, "the lower piece, to its end"

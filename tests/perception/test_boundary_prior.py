@@ -90,7 +90,8 @@ def _stepped() -> tuple[SyntheticScene, np.ndarray, np.ndarray]:
 def test_a_prior_keeps_the_piece_between_corners_where_it_lies() -> None:
     scene, gallbladder, liver = _stepped()
     cv = scene.centre_px[1]
-    params = BoundaryParams(end_corner_span=0.0)  # the step cuts the interface in two
+    # The step cuts the interface in two, and neither piece is taken back in.
+    params = BoundaryParams(end_corner_span=0.0, end_piece_along_deg=0.0)
     plain = extract_boundary(gallbladder, liver, None, scene.cloud, params)
     assert plain.ok, plain.error
     upper_kept = bool(plain.boundary_pixels[:, 1].max() < cv + 10)
