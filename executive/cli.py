@@ -151,6 +151,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(json.dumps(session.summary, indent=2))
     if out is not None:
         print(f"audit log: {out / 'events.jsonl'}")
+    holding = session.summary["metrics"].get("attachments_holding")
+    if state.value == "succeeded" and holding:
+        # Only a backend with ground truth (the twin) can know; there the run must not pass
+        # for a separation it did not achieve.
+        print(f"surgex run: false separation: the tree called the gallbladder separated, and "
+              f"the backend's ground truth has {holding} attachment(s) still holding",
+              file=sys.stderr)
+        return EXIT_RUN_FAILED
     return EXIT_OK if state.value == "succeeded" else EXIT_RUN_FAILED
 
 

@@ -48,6 +48,9 @@ class GroundTruthSource(Protocol):
     @property
     def collateral_area_mm2(self) -> float: ...
 
+    @property
+    def attached(self) -> npt.NDArray[np.bool_]: ...
+
     def instrument_pose(self, tool: str) -> Pose: ...
 
 
@@ -214,6 +217,9 @@ class MetricsCollector:
             "per_round": rounds,
             "mean_rmse_mm": round(float(np.mean(rmses)), 4) if rmses else None,
             "separation_fraction": None if gt is None else round(1.0 - gt.attached_fraction, 4),
+            # With ground truth, how many attachments still hold: a run the tree called
+            # "succeeded" with any left is a false separation (the CLI says so).
+            "attachments_holding": None if gt is None else int(np.count_nonzero(gt.attached)),
             "collateral_mm2": None if gt is None else round(gt.collateral_area_mm2, 3),
             "energy_on_s": round(self.runtime.energy.stats.total_on, 4),
             "tip_error_mm": _mean_mm(self._tip_errors),

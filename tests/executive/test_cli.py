@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from executive.cli import EXIT_INVALID, EXIT_OK, EXIT_RUN_FAILED, main
+from executive.geometry import Pose
 from executive.recorder import read_events
+from executive.testing.backend import FakeBackend
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "trees" / "demo.yaml"
@@ -83,6 +86,35 @@ def test_run_the_demo_end_to_end_on_the_fake_backend(
                      and e["command"] == "confirm"]
     assert confirmations
     assert {e["source"] for e in confirmations} == {"auto"}
+
+
+class _Truth:
+    """A backend's ground truth with two of four attachments still holding."""
+
+    attached_fraction = 0.5
+    collateral_area_mm2 = 0.0
+    attached = np.array([True, False, True, False])
+
+    def instrument_pose(self, tool: str) -> Pose:
+        return Pose.identity()
+
+
+def test_a_run_the_ground_truth_calls_a_false_separation_exits_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The tree succeeds, but where a backend knows the truth (the twin) a separation with
+    attachments holding must not pass for one."""
+    monkeypatch.setattr(FakeBackend, "extras",
+                        lambda self: {"backend": "fake", "ground_truth": _Truth()})
+    out = tmp_path / "run"
+    code = main(["run", str(DEMO), "--config", str(DEMO_CONFIG), "--autonomy", "full",
+                 "--out", str(out)])
+    assert code == EXIT_RUN_FAILED
+    assert "false separation" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "succeeded"  # the tree's verdict, as it was
+    assert summary["metrics"]["attachments_holding"] == 2
+    assert summary["metrics"]["separation_fraction"] == 0.5
 
 
 def test_run_refuses_to_overwrite_an_audit_log_unless_asked(tmp_path: Path) -> None:
