@@ -156,7 +156,9 @@ class VisualCorrection:
 
     A keypoint whose sample lay further than ``max_spread`` from a Scene's consensus is
     *suspect*: it gives no sample until a consensus finds it agreeing again or its track is
-    lost or new. Without that memory a keypoint outvoted while others were seen is believed
+    lost or new, or until, with a converged bias, it is read within ``prior_gate`` of where
+    that bias puts its site. Without that memory a keypoint outvoted while others were seen is
+    believed
     as soon as it is the only one: builtin seed 71 lifted a PCH screw 7 mm off for two
     seconds, outvoted beside the TipHook, and when the TipHook coasted the screw alone put the
     hook 8.4 mm from its kinematics and the vision/kinematics monitor faulted the run. A true
@@ -260,6 +262,18 @@ class VisualCorrection:
                     witnesses.append(sample)
                 else:
                     samples[name] = sample
+        prior = self.estimator.estimate
+        if prior.converged and prior.bias is not None:
+            # A suspect read where the converged bias puts its site is read right again: builtin
+            # seed 109 (2026-12-22) had three screws, outvoted for a moment while `align` turned
+            # the hook, stay suspect while read within a millimetre of their sites, and a
+            # TipHook lifted 7 mm off on the tissue behind the hook's thin tip was the lone
+            # trusted sample: the vision/kinematics monitor faulted the run at 8.9 mm before its
+            # first round. A true shift of the kinematics moves every keypoint off the old bias
+            # alike, so this re-admits none of them then.
+            for name, sample in samples.items():
+                if name in self.suspect and np.linalg.norm(sample - prior.bias) <= self.prior_gate:
+                    self.suspect.discard(name)
         lone = [name for name in samples if name not in self.suspect]
         if len(lone) == 1 and any(np.linalg.norm(samples[lone[0]] - witness) > self.witness_gate
                                   for witness in witnesses):
@@ -267,7 +281,6 @@ class VisualCorrection:
             return None
         trusted = [sample for name, sample in samples.items() if name not in self.suspect]
         residual = consensus_residual(trusted, self.max_spread)
-        prior = self.estimator.estimate
         if residual is None and len(trusted) >= 2 and prior.converged and prior.bias is not None:
             near = [sample for sample in trusted
                     if np.linalg.norm(sample - prior.bias) <= self.prior_gate]

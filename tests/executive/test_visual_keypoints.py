@@ -238,6 +238,30 @@ def test_a_suspect_keypoint_is_trusted_again_once_it_agrees_or_its_track_is_new(
     assert c.suspect == set(), "a lost track starts again as a new measurement"
 
 
+#: builtin seed 109: a TipHook lifted 7 mm off, onto the tissue behind the hook's thin tip.
+TIP_ON_TISSUE = np.array([0.001, -0.002, 0.0068])
+
+
+def test_suspects_read_where_the_converged_bias_puts_them_are_trusted_again() -> None:
+    """Builtin seed 109: screws outvoted for a moment stay suspect while read right, and a
+    lone misread TipHook must not be the only sample then."""
+    c, driver = converged()
+    screws = ("LeftScrewTop", "RightScrewTop")
+    driver.stamp = 3.0
+    outvoted = {name: TrackState.CONFIRMED for name in (*screws, "TipHook", "StartHook",
+                                                        "CentralHook")}
+    c.update(scene(3.0, outvoted, misread={"LeftScrewTop": SCREW_MISREAD,
+                                           "RightScrewTop": -SCREW_MISREAD}))
+    assert c.suspect == set(screws)
+    driver.stamp = 3.1
+    turned = {name: TrackState.CONFIRMED for name in (*screws, "TipHook")}
+    c.update(scene(3.1, turned, misread={"TipHook": TIP_ON_TISSUE}))
+    assert c.last_residual_stamp == 3.1
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS, atol=1e-9), "the screws, read right, measure"
+    assert c.suspect == {"TipHook"}
+
+
 def test_a_true_shift_of_the_kinematics_still_reaches_the_monitor() -> None:
     """Every keypoint moves alike: they agree, nothing is suspect, the residual shows it."""
     c, driver = converged()
@@ -249,6 +273,21 @@ def test_a_true_shift_of_the_kinematics_still_reaches_the_monitor() -> None:
     assert c.last_residual is not None
     assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
     assert c.suspect == set()
+
+
+def test_a_true_shift_is_measured_even_with_suspects_left_from_before() -> None:
+    """Suspects are re-admitted only where the *old* bias puts them: after a true shift
+    every keypoint reads off it alike, none is re-admitted, and the shift is measured."""
+    c, driver = converged()
+    driver.stamp = 3.0
+    outvoted = {name: TrackState.CONFIRMED for name in ("LeftScrewTop", "TipHook", "StartHook")}
+    c.update(scene(3.0, outvoted, misread={"LeftScrewTop": SCREW_MISREAD}))
+    assert c.suspect == {"LeftScrewTop"}
+    shift = np.array([0.009, 0.0, 0.0])
+    driver.stamp = 3.1
+    c.update(scene(3.1, outvoted, misread=dict.fromkeys(outvoted, shift)))
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
 
 
 #: builtin seed 30: a RightScrewTop lifted behind the tool (the window on the learned mask's edge
