@@ -281,9 +281,10 @@ def extract_boundary(
     attached and is not yet cut (the executive's dissection map, ``skills.dissection_map``).
     The paper's rules pick the side of the skeleton with more liver contact and, here, the
     longest piece between the interface's end corners; once part of the interface is cut, the
-    freed sac lies on the liver along its other edge too, and that edge can win (twin seeds 97
-    and 113 with the builtin masks: attachments held on the side the dissection map covered
-    while every Scene showed the free far edge as the boundary, 40 rounds without a cut). With
+    freed sac lies on the liver along its other edge too, and that edge can win as the longest
+    piece (twin seeds 97 and 113 with the builtin masks: attachments held where the dissection
+    map's uncut points lay while every Scene showed the free far edge as the boundary, 40
+    passes without a cut). With
     a prior, the side and the piece are those with the most contact points within
     ``prior_radius`` of it, where at least ``prior_min_points`` are; otherwise the paper's.
     """
