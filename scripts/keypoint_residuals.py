@@ -1,0 +1,81 @@
+"""Per Scene, each keypoint track's error against the twin's truth and what the visual
+correction makes of it: for the vision/kinematics monitor's faults (docs/status.md, ninth
+evaluation, "Misread keypoints under the monitor").
+
+Runs the main tree on one seed as the CLI does (`--config config/run.yaml --autonomy full`)
+up to T1 and prints, for every new Scene from T0 on, one line: the time, the correction's
+residual (|tracked − kinematic|, mm) and the Scene it belongs to, the estimated bias (mm), the
+suspect keypoints, and each track as NAME:STATE ERROR (state l/t/c/o: lost, tentative,
+confirmed, coasting; error in mm against `ground_truth.keypoints_3d()`).
+
+    .venv/bin/python scripts/keypoint_residuals.py --seed 109 --arm psm2 --instrument fbf \\
+        --perception builtin --from 45 --to 49.1
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from executive.config import RunConfig, load_run_config
+from executive.session import Session
+from perception.scene import KEYPOINTS, Instrument
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--arm", default="psm1")
+    parser.add_argument("--instrument", default="pch", choices=[i.value for i in Instrument])
+    parser.add_argument("--perception", default="builtin", choices=("oracle", "builtin"))
+    parser.add_argument("--from", dest="t0", type=float, default=0.0, help="twin seconds")
+    parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")
+    args = parser.parse_args()
+
+    config = load_run_config(ROOT / "config/run.yaml")
+    data = config.model_dump()
+    data.update(autonomy="full", max_duration=args.t1)
+    data["backend"]["options"]["perception"] = args.perception
+    session = Session.create(ROOT / "trees/cholecystectomy_dissection.yaml",
+                             RunConfig.model_validate(data), seed=args.seed, out=None)
+    truth = session.runtime.extras["ground_truth"]
+    names = list(KEYPOINTS[Instrument(args.instrument)])
+    seen: list[float] = []
+    metrics_hook = session.runner.on_tick
+
+    def on_tick(runner: Any) -> None:
+        if metrics_hook is not None:
+            metrics_hook(runner)
+        runtime = session.runtime
+        now = runtime.clock.now()
+        scene = runtime.scene
+        if scene is None or now < args.t0 or (seen and scene.stamp == seen[-1]):
+            return
+        seen.append(scene.stamp)
+        true_points = truth.keypoints_3d()[args.instrument]
+        correction = runtime.visual[args.arm]
+        residual = correction.last_residual
+        bias = correction.estimator.estimate.bias
+        estimate = scene.instruments.get(args.instrument)
+        tracks = [] if estimate is None else [
+            f"{name}:{track.state.value[0]}"
+            f"{np.linalg.norm(track.position - true_points[names.index(name)]) * 1e3:.1f}"
+            for name, track in estimate.tracks.items()]
+        print(f"{now:7.1f} residual "
+              f"{'-' if residual is None else f'{np.linalg.norm(residual) * 1e3:.1f}'} mm "
+              f"(Scene {correction.last_residual_stamp}) bias "
+              f"{'-' if bias is None else np.round(bias * 1e3, 1)} mm "
+              f"suspect {sorted(correction.suspect)} | {' '.join(tracks)}", flush=True)
+
+    session.runner.on_tick = on_tick
+    session.runner.run(max_duration=args.t1)
+    session._close()
+
+
+if __name__ == "__main__":
+    main()
