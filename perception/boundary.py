@@ -68,7 +68,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 from skimage.morphology import skeletonize
 
-from perception.scene import BoolArray, FloatArray, SurfaceFrame
+from perception.scene import BoolArray, FloatArray, SurfaceFrame, as_boundary_prior
 
 __all__ = [
     "BoundaryParams",
@@ -216,6 +216,8 @@ class BoundaryResult:
             (``BoundaryParams.liver_bed_ends``).
         prior_points: finite points of the prior the extractor was given (0: none).
         prior_support: of the boundary's points, those within ``prior_radius`` of the prior.
+        side_by_prior: the note saying the prior chose the side against the paper's rule, or
+            ``None`` (it is in ``notes`` too).
         cloud_valid_fraction: fraction of (sampled) gallbladder pixels with a finite point.
         quality: OK, DEGRADED (see ``notes``) or NONE (see ``error``).
         error: why there is no boundary, or ``None``.
@@ -237,6 +239,7 @@ class BoundaryResult:
     bed_trimmed_points: int = 0
     prior_points: int = 0
     prior_support: int = 0
+    side_by_prior: str | None = None
     cloud_valid_fraction: float = 0.0
     quality: BoundaryQuality = BoundaryQuality.NONE
     error: str | None = None
@@ -479,6 +482,7 @@ def _extract(
         )
     # Contour points the prior supports (None: no prior, or it is ignored).
     supported = _supported(contour_xyz, contour_valid, prior_points, params.prior_radius)
+    side_by_prior: str | None = None
     if params.side == "auto":
         side: Literal["right", "left"] = "right" if contact["right"] >= contact["left"] else "left"
         if supported is not None:
@@ -489,11 +493,12 @@ def _extract(
             best: Literal["right", "left"] = ("right" if support["right"] >= support["left"]
                                              else "left")
             if support[best] >= params.prior_min_points and best != side:
-                notes.append(
+                side_by_prior = (
                     f"kept the {best} side, where the prior lies ({support[best]} vs "
                     f"{support[side]} contact points within {params.prior_radius * 1e3:.1f} mm "
                     f"of it), not the {side} side with more contact ({contact[side]} vs "
                     f"{contact[best]} px)")
+                notes.append(side_by_prior)
                 side = best
     else:
         side = params.side
@@ -527,6 +532,7 @@ def _extract(
         partial, boundary_points=boundary_points, boundary_pixels=boundary_pixels, side=side,
         bed_trimmed_points=n_bed,
         prior_support=0 if supported is None else int(supported[kept].sum()),
+        side_by_prior=side_by_prior,
     )
     if boundary_points.shape[0] < params.min_boundary_points:
         notes.append(
@@ -1056,11 +1062,9 @@ def _start_after_largest_gap(indices: IntArray, visible_before: IntArray) -> Int
 def _prior_points(prior: npt.ArrayLike | None) -> FloatArray | str:
     """The finite rows of a prior, (K, 3) (none for ``None``), or what is wrong with it."""
     try:
-        points = np.asarray(np.zeros((0, 3)) if prior is None else prior, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        return f"boundary prior is not an array of numbers: {exc}"
-    if points.ndim != 2 or points.shape[1] != 3:
-        return f"boundary prior must have shape (K, 3), got {points.shape}"
+        points = as_boundary_prior(prior)
+    except ValueError as exc:
+        return str(exc)
     return np.asarray(points[np.all(np.isfinite(points), axis=1)], dtype=np.float64)
 
 

@@ -386,6 +386,19 @@ class SceneSource(Protocol):
         ...
 
 
+def as_boundary_prior(points: npt.ArrayLike | None) -> FloatArray:
+    """A boundary prior as a read-only (K, 3) float array (``None``: none); ``ValueError``
+    naming the shape otherwise. What every :class:`BoundaryPriorSink` checks."""
+    try:
+        prior = np.zeros((0, 3)) if points is None else np.array(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"boundary prior is not an array of numbers: {exc}") from exc
+    if prior.ndim != 2 or prior.shape[1] != 3:
+        raise ValueError(f"boundary prior must have shape (K, 3), got {prior.shape}")
+    prior.flags.writeable = False
+    return prior
+
+
 @runtime_checkable
 class BoundaryPriorSink(Protocol):
     """A Scene source that takes advice on where the boundary is attached.
@@ -394,7 +407,8 @@ class BoundaryPriorSink(Protocol):
     energy and where energy has been since (``skills.dissection_map``). The boundary extractor
     uses such points to choose between the stretches of contact a frame shows
     (:func:`perception.boundary.extract_boundary`, ``prior``). Sources that do not implement
-    this protocol (scripted Scenes, a remote perception node) simply go without.
+    this protocol (perception in another process, for now) simply go without;
+    ``executive.testing.ScriptedPerception`` records the advice.
     """
 
     def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:

@@ -70,6 +70,7 @@ from perception.scene import (
     StereoCamera,
     StereoFrame,
     TissueClass,
+    as_boundary_prior,
 )
 from perception.segmentation import (
     OracleNoise,
@@ -453,11 +454,7 @@ class PerceptionPipeline:
 
     def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:
         """Advice for the boundary extractor (:class:`perception.scene.BoundaryPriorSink`)."""
-        prior = np.zeros((0, 3)) if points is None else np.array(points, dtype=np.float64)
-        if prior.ndim != 2 or prior.shape[1] != 3:
-            raise ValueError(f"boundary prior must have shape (K, 3), got {prior.shape}")
-        prior.flags.writeable = False
-        self._boundary_prior = prior
+        self._boundary_prior = as_boundary_prior(points)
 
     def reset_tracks(self) -> None:
         self.trackers = {i.value: InstrumentTracker(i, self.tracking_params) for i in Instrument}
@@ -636,9 +633,8 @@ class PerceptionPipeline:
         if result.error is not None:
             errors.append(f"boundary: {result.error}")
         else:
-            chosen = "; ".join(n for n in result.notes if "the prior lies" in n)
-            if chosen:
-                errors.append(f"boundary: {chosen}")
+            if result.side_by_prior is not None:
+                errors.append(f"boundary: {result.side_by_prior}")
             if result.quality is BoundaryQuality.DEGRADED and result.occluded_points:
                 hidden = "; ".join(n for n in result.notes if "occluded" in n)
                 errors.append(f"boundary: degraded, {hidden}")

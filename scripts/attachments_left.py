@@ -21,12 +21,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from main_tree_session import main_tree_session
 
-from executive.config import RunConfig, load_run_config
-from executive.session import Session
 from skills.dissection_map import DissectedParams, dissection_of, look_up, uncut_mask
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
@@ -37,13 +34,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
 
-    config = load_run_config(ROOT / "config/run.yaml")
-    data = config.model_dump()
-    data.update(autonomy="full", max_duration=args.max_duration)
-    data["backend"]["options"]["perception"] = args.perception
-    session = Session.create(ROOT / "trees/cholecystectomy_dissection.yaml",
-                             RunConfig.model_validate(data), seed=args.seed, out=args.out,
-                             overwrite=True)
+    session = main_tree_session(args.seed, args.perception, args.max_duration, args.out)
     # The runner and then the picture, before the session closes the twin (and its renderer).
     session.runner.run(max_duration=session.config.max_duration)
     twin = session.backend.twin  # type: ignore[attr-defined]

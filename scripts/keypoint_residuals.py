@@ -15,16 +15,12 @@ confirmed, coasting; error in mm against `ground_truth.keypoints_3d()`).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from main_tree_session import main_tree_session
 
-from executive.config import RunConfig, load_run_config
-from executive.session import Session
 from perception.scene import KEYPOINTS, Instrument
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
@@ -37,12 +33,7 @@ def main() -> None:
     parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")
     args = parser.parse_args()
 
-    config = load_run_config(ROOT / "config/run.yaml")
-    data = config.model_dump()
-    data.update(autonomy="full", max_duration=args.t1)
-    data["backend"]["options"]["perception"] = args.perception
-    session = Session.create(ROOT / "trees/cholecystectomy_dissection.yaml",
-                             RunConfig.model_validate(data), seed=args.seed, out=None)
+    session = main_tree_session(args.seed, args.perception, args.t1)
     truth = session.runtime.extras["ground_truth"]
     names = list(KEYPOINTS[Instrument(args.instrument)])
     seen: list[float] = []

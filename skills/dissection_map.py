@@ -160,8 +160,8 @@ def boundary_prior(dissection: DissectionMap, params: DissectedParams | None = N
     (:meth:`executive.runtime.Runtime.set_boundary_prior`).
 
     Once part of the interface is cut, the freed sac lies on the liver along its far edge too,
-    and by the paper's rule (the side with more contact) that edge became the Scene's boundary
-    while attachments held where the map's uncut points lie (twin seeds 97, 113 and 115 with
+    and as the longest piece of contact that edge became the Scene's boundary while attachments
+    held where the map's uncut points lie (twin seeds 97, 113 and 115 with
     builtin perception: 40 passes with nothing to cut, 0.73, 0.82 and 0.91 separated).
     """
     return np.asarray(dissection.attached[uncut_mask(dissection, params or DissectedParams())],

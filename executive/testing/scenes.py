@@ -37,6 +37,7 @@ from perception.scene import (
     StereoFrame,
     SurfaceFrame,
     TrackState,
+    as_boundary_prior,
 )
 
 FloatArray = npt.NDArray[np.float64]
@@ -212,9 +213,7 @@ class ScriptedPerception:
 
     def set_boundary_prior(self, points: npt.ArrayLike | None) -> None:
         """Record the advice (:class:`~perception.scene.BoundaryPriorSink`)."""
-        prior = np.zeros((0, 3)) if points is None else np.array(points, dtype=np.float64)
-        if prior.ndim != 2 or prior.shape[1] != 3:
-            raise ValueError(f"boundary prior must have shape (K, 3), got {prior.shape}")
+        prior = as_boundary_prior(points)
         with self._lock:
             self.boundary_priors.append((self._clock.now(), prior))
 
