@@ -203,6 +203,9 @@ class VisualCorrection:
         self.witness_gate = float(witness_gate)
         #: keypoints last seen disagreeing with a consensus (see the class docstring)
         self.suspect: set[str] = set()
+        #: keypoints whose track is new (started or restarted) and has not yet agreed with
+        #: another keypoint or with the converged bias: on probation (see the class docstring)
+        self.probation: set[str] = set()
         self.estimator = KinematicBiasEstimator(params)
         self._stamps: deque[float] = deque(maxlen=history)
         self._poses: deque[Pose] = deque(maxlen=history)
@@ -240,13 +243,16 @@ class VisualCorrection:
         estimate = scene.instruments.get(self.instrument)
         if estimate is None:
             return None
-        for name in list(self.suspect):
-            track = estimate.tracks.get(name)
-            if track is None or track.state in (TrackState.LOST, TrackState.TENTATIVE):
-                self.suspect.discard(name)  # a new track: a new measurement
+        anchor = self.anchor or "anchor"
+        states = {name: track.state for name, track in estimate.tracks.items()}
+        states.setdefault(anchor, estimate.tip_state if estimate.tip is not None
+                          else TrackState.LOST)
+        for name in (*self.keypoint_offsets, anchor):
+            if states.get(name, TrackState.LOST) in (TrackState.LOST, TrackState.TENTATIVE):
+                self.suspect.discard(name)  # a new track: a new measurement, on probation
+                self.probation.add(name)
         samples: dict[str, FloatArray] = {}
         witnesses: list[FloatArray] = []
-        anchor = self.anchor or "anchor"
         if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
             kinematic = self._point_at(scene.stamp, self.anchor_offset)
             if kinematic is not None and np.all(np.isfinite(estimate.tip)):
@@ -272,12 +278,25 @@ class VisualCorrection:
             # first round. A true shift of the kinematics moves every keypoint off the old bias
             # alike, so this re-admits none of them then.
             for name, sample in samples.items():
-                if name in self.suspect and np.linalg.norm(sample - prior.bias) <= self.prior_gate:
+                if np.linalg.norm(sample - prior.bias) <= self.prior_gate:
                     self.suspect.discard(name)
+                    self.probation.discard(name)
         lone = [name for name in samples if name not in self.suspect]
         if len(lone) == 1 and any(np.linalg.norm(samples[lone[0]] - witness) > self.witness_gate
                                   for witness in witnesses):
             self.suspect.add(lone[0])
+            return None
+        if len(lone) == 1 and witnesses:
+            self.probation.discard(lone[0])  # a witness agrees with it (within its gate)
+        if (len(lone) == 1 and lone[0] in self.probation and prior.converged
+                and prior.bias is not None):
+            # A new track alone, off the converged bias (it would have left probation above):
+            # builtin seeds 108, 109 and 112 (2026-12-23) each faulted on a track restarted on
+            # a misread keypoint — the FBF's Center 6.9 and 34 mm off on the tissue between the
+            # jaws, a PCH LeftScrewTop 7.2 mm off — confirmed the moment the good keypoint was
+            # lost, and believed as the only sample. It measures once another keypoint agrees
+            # with it (a true shift moves every keypoint alike) or it reads where the bias puts
+            # its site.
             return None
         trusted = [sample for name, sample in samples.items() if name not in self.suspect]
         residual = consensus_residual(trusted, self.max_spread)
@@ -291,6 +310,7 @@ class VisualCorrection:
                     self.suspect.add(name)
                 else:
                     self.suspect.discard(name)
+                    self.probation.discard(name)
         return residual
 
     def _point_at(self, stamp: float, offset: FloatArray) -> FloatArray | None:
