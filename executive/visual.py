@@ -170,6 +170,18 @@ class VisualCorrection:
     lifted 7.5 mm behind the tool was confirmed as a new track beside the StartHook, the only
     other keypoint seen, and alone put the hook 9.3 mm from its kinematics: the monitor
     faulted the run mid-round). A true shift moves the witness alike, and is measured.
+
+    A new track (started, restarted after it was lost, or confirmed again after it coasted) is
+    on *probation* until another
+    keypoint or a witness agrees with it, or, with a converged bias, it reads within
+    ``prior_gate`` of where that bias puts its site. On probation it still counts for
+    :meth:`track_state` and joins every consensus, but alone it measures nothing: builtin seeds
+    108, 109 and 112 each faulted when a track restarted on a misread keypoint (the FBF's
+    Center 6.9 and 34 mm off on the tissue between the jaws, a PCH screw 7.2 mm off) was
+    confirmed the moment the good keypoint was lost and was the only sample. The price: a true
+    shift seen by one new keypoint alone is not measured until a second keypoint sees the tool
+    (several new tracks that agree are measured at once); before the bias has converged
+    nothing is on probation.
     """
 
     def __init__(
@@ -248,8 +260,14 @@ class VisualCorrection:
         states.setdefault(anchor, estimate.tip_state if estimate.tip is not None
                           else TrackState.LOST)
         for name in (*self.keypoint_offsets, anchor):
-            if states.get(name, TrackState.LOST) in (TrackState.LOST, TrackState.TENTATIVE):
+            state = states.get(name, TrackState.LOST)
+            if state in (TrackState.LOST, TrackState.TENTATIVE):
                 self.suspect.discard(name)  # a new track: a new measurement, on probation
+            if state is not TrackState.CONFIRMED:
+                # A coasting track that is confirmed again took its measurement by a
+                # prediction that drifted while it coasted: builtin seed 109 (tenth session),
+                # the FBF's Center coasted 7.5 mm off and was confirmed again on a misread
+                # 6.9 mm off, the only sample; the monitor faulted at 9.9 mm.
                 self.probation.add(name)
         samples: dict[str, FloatArray] = {}
         witnesses: list[FloatArray] = []

@@ -5,8 +5,8 @@ evaluation, "Misread keypoints under the monitor").
 Runs the main tree on one seed as the CLI does (`--config config/run.yaml --autonomy full`)
 up to T1 and prints, for every new Scene from T0 on, one line: the time, the correction's
 residual (|tracked − kinematic|, mm) and the Scene it belongs to, the estimated bias (mm), the
-suspect keypoints, and each track as NAME:STATE ERROR (state l/t/c/o: lost, tentative,
-confirmed, coasting; error in mm against `ground_truth.keypoints_3d()`).
+suspect keypoints and those on probation, and each track as NAME:STATE ERROR (state l/t/c/o:
+lost, tentative, confirmed, coasting; error in mm against `ground_truth.keypoints_3d()`).
 
     .venv/bin/python scripts/keypoint_residuals.py --seed 109 --arm psm2 --instrument fbf \\
         --perception builtin --from 45 --to 49.1
@@ -20,7 +20,11 @@ from typing import Any
 import numpy as np
 from main_tree_session import main_tree_session
 
-from perception.scene import KEYPOINTS, Instrument
+from perception.scene import KEYPOINTS, Instrument, TrackState
+
+#: one letter per track state (coasting and confirmed share their first)
+_LETTER = {TrackState.LOST: "l", TrackState.TENTATIVE: "t", TrackState.CONFIRMED: "c",
+           TrackState.COASTING: "o"}
 
 
 def main() -> None:
@@ -54,14 +58,15 @@ def main() -> None:
         bias = correction.estimator.estimate.bias
         estimate = scene.instruments.get(args.instrument)
         tracks = [] if estimate is None else [
-            f"{name}:{track.state.value[0]}"
+            f"{name}:{_LETTER[track.state]}"
             f"{np.linalg.norm(track.position - true_points[names.index(name)]) * 1e3:.1f}"
             for name, track in estimate.tracks.items()]
         print(f"{now:7.1f} residual "
               f"{'-' if residual is None else f'{np.linalg.norm(residual) * 1e3:.1f}'} mm "
               f"(Scene {correction.last_residual_stamp}) bias "
               f"{'-' if bias is None else np.round(bias * 1e3, 1)} mm "
-              f"suspect {sorted(correction.suspect)} | {' '.join(tracks)}", flush=True)
+              f"suspect {sorted(correction.suspect)} probation {sorted(correction.probation)} | "
+              f"{' '.join(tracks)}", flush=True)
 
     session.runner.on_tick = on_tick
     session.runner.run(max_duration=args.t1)

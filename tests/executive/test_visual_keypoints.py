@@ -342,3 +342,104 @@ def test_a_true_shift_moves_the_witness_too_and_reaches_the_monitor() -> None:
     assert c.last_residual is not None
     assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
     assert c.suspect == set()
+
+
+# A new track alone, off the converged bias, is on probation (builtin seeds 108, 109, 112:
+# each faulted when a track restarted on a misread keypoint was confirmed the moment the good
+# keypoint was lost, and was believed as the only sample).
+
+def restart(c: VisualCorrection, driver: StubDriver, stamp: float, visible: dict[str, TrackState],
+            misread: dict[str, np.ndarray] | None = None) -> None:
+    """``visible``'s tracks start (tentative, one Scene) and are confirmed the next."""
+    starting = {name: TrackState.TENTATIVE if state is TrackState.CONFIRMED else state
+                for name, state in visible.items()}
+    for t, states in ((stamp, starting), (stamp + 0.1, visible)):
+        driver.stamp = t
+        c.update(scene(t, states, misread=misread))
+
+
+def test_a_new_track_alone_off_the_converged_bias_measures_nothing() -> None:
+    """Builtin seed 112: the TipHook lost, a LeftScrewTop restarted 7 mm off is all that is seen."""
+    c, driver = converged()
+    alone = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.LOST,
+             "CentralScrew": TrackState.LOST}
+    restart(c, driver, 3.0, alone, misread={"LeftScrewTop": SCREW_MISREAD})
+    assert c.last_residual_stamp == pytest.approx(2.9), "nothing measured from the new screw"
+    assert c.probation >= {"LeftScrewTop"}
+    assert c.state.bias is not None
+    assert np.allclose(c.state.bias, BIAS, atol=1e-6)
+
+
+def test_a_new_anchor_alone_off_the_converged_bias_measures_nothing() -> None:
+    """Builtin seed 108: the FBF's Center (its anchor) restarted 34 mm off, confirmed alone."""
+    c, driver = converged()
+    off = np.array([0.02, -0.025, 0.01])
+    driver.stamp = 3.0
+    c.update(scene(3.0, {"CentralScrew": TrackState.LOST, "TipHook": TrackState.LOST}))
+    restart(c, driver, 3.1, {"CentralScrew": TrackState.CONFIRMED},
+            misread={"CentralScrew": off})
+    assert c.last_residual_stamp == pytest.approx(2.9)
+    assert "CentralScrew" in c.probation
+
+
+def test_a_new_track_alone_where_the_bias_puts_it_measures() -> None:
+    c, driver = converged()
+    restart(c, driver, 3.0, {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.LOST,
+                             "CentralScrew": TrackState.LOST})
+    assert c.last_residual_stamp == pytest.approx(3.1)
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS, atol=1e-9)
+    assert "LeftScrewTop" not in c.probation
+
+
+def test_a_new_track_measures_alone_once_another_keypoint_agreed_with_it() -> None:
+    c, driver = converged()
+    seen = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+    restart(c, driver, 3.0, {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED})
+    assert "LeftScrewTop" not in c.probation, "it agreed with the TipHook"
+    shift = np.array([0.004, 0.0, 0.0])  # then read off the old bias, alone: a slow drift, say
+    driver.stamp = 3.2
+    c.update(scene(3.2, {**seen, "TipHook": TrackState.COASTING},
+                   misread={"LeftScrewTop": shift}))
+    assert c.last_residual_stamp == pytest.approx(3.2)
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
+
+
+def test_a_true_shift_seen_by_new_tracks_together_reaches_the_monitor() -> None:
+    """The tool jumps in the image: every track restarts, and they agree off the old bias."""
+    c, driver = converged()
+    shift = np.array([0.009, 0.0, 0.0])
+    seen = {"CentralScrew": TrackState.CONFIRMED, "LeftScrewTop": TrackState.CONFIRMED,
+            "TipHook": TrackState.CONFIRMED}
+    restart(c, driver, 3.0, seen, misread=dict.fromkeys(seen, shift))
+    assert c.last_residual_stamp == pytest.approx(3.1)
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, BIAS + shift, atol=1e-9)
+    assert c.probation & set(seen) == set()
+
+
+def test_the_price_a_true_shift_seen_by_one_new_track_alone_is_not_measured() -> None:
+    """The trade-off, stated: with one new keypoint and nothing to corroborate it, a true shift
+    cannot be told from a misread and is left unmeasured (docs/skills.md)."""
+    c, driver = converged()
+    shift = np.array([0.009, 0.0, 0.0])
+    restart(c, driver, 3.0, {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.LOST,
+                             "CentralScrew": TrackState.LOST},
+            misread={"LeftScrewTop": shift})
+    assert c.last_residual_stamp == pytest.approx(2.9)
+
+
+def test_a_track_confirmed_again_after_it_coasted_is_on_probation() -> None:
+    """Builtin seed 109 (tenth session): the FBF's Center coasted, its prediction drifting, and
+    was confirmed again on a misread 6.9 mm off, the only keypoint measuring the tool."""
+    c, driver = converged()
+    off = np.array([0.005, 0.0, -0.003])
+    for stamp, state in ((3.0, TrackState.COASTING), (3.1, TrackState.CONFIRMED)):
+        driver.stamp = stamp
+        c.update(scene(stamp, {"CentralScrew": state}, misread={"CentralScrew": off}))
+    assert c.last_residual_stamp == pytest.approx(2.9), "the misread alone measures nothing"
+    driver.stamp = 3.2
+    c.update(scene(3.2, {"CentralScrew": TrackState.CONFIRMED}))  # read right again
+    assert c.last_residual_stamp == pytest.approx(3.2)
+    assert "CentralScrew" not in c.probation
