@@ -143,6 +143,12 @@ class BoundaryParams(BaseModel):
     end_corner_chord: float = Field(
         0.003, gt=0.0, description="chord each side of a contour point for its turning, m"
     )
+    end_corner_wide_chord: float = Field(
+        0.006, ge=0.0,
+        description="the turning is also measured between chords this long (m): a corner "
+        "rounded over two bends, each under end_corner_deg at end_corner_chord, turns by more "
+        "over the wider chords (0: no such test)",
+    )
     end_corner_span: float = Field(
         0.020,
         ge=0.0,
@@ -1095,7 +1101,9 @@ def _between_end_corners(
     turning of the contour, measured between chords of ``end_corner_chord`` on each side, peaks
     there. The run is cut at every peak above ``end_corner_deg`` that has a full chord on both
     sides and more than 1.5 chords of run beyond it (a run that merely ends on a rounded tip
-    has no such peak), and the longest piece (in the image) is kept — or, with ``support``
+    has no such peak) — measured over ``end_corner_chord`` and again over
+    ``end_corner_wide_chord``, for a corner rounded over bends that each turn less — and the
+    longest piece (in the image) is kept — or, with ``support``
     (per point of ``kept``, whether the prior supports it), the piece with the most supported
     points, where one has at least ``prior_min_points``.
 
@@ -1124,21 +1132,19 @@ def _between_end_corners(
     chord = params.end_corner_chord / metres_per_px
     if s[-1] < 3.0 * chord:
         return kept
-    back = np.stack((np.interp(s - chord, s, p[:, 0]), np.interp(s - chord, s, p[:, 1])), 1)
-    ahead = np.stack((np.interp(s + chord, s, p[:, 0]), np.interp(s + chord, s, p[:, 1])), 1)
-    a, b = p - back, ahead - p
-    norm = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
-    cosine = np.einsum("ij,ij->i", a, b) / np.maximum(norm, 1e-12)
     # Signed: positive where the path turns the way the contour goes round the organ (convex).
     orientation = math.copysign(1.0, _signed_area(contour))
-    convex = orientation * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) > 0.0
-    turning = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-    turning = np.where(convex, turning, -turning)
-    # A corner cuts off a run past the end only when there is more than a chord beyond it:
-    # a run ending on a rounded tip turns sharply within its last chord, and keeps it.
-    margin = 1.5 * chord
-    interior = (s >= margin) & (s <= s[-1] - margin) & (norm > 0)
-    sharp = interior & (turning > params.end_corner_deg)
+    turning, sharp = _sharp_turns(p, s, chord, orientation, params.end_corner_deg)
+    wide = params.end_corner_wide_chord / metres_per_px
+    if params.end_corner_wide_chord > params.end_corner_chord and s[-1] >= 3.0 * wide:
+        # Builtin seed 124 (tenth session): under the pull the sac's end met its attached
+        # side at a corner rounded over two bends of 29 degrees 5 mm apart, each under the
+        # threshold at 3 mm chords; the run went on along the free end, and the pull read
+        # 3 mm of deviation where the twin's boundary had 0.5 mm, for 40 s and two grasps.
+        wide_turning, wide_sharp = _sharp_turns(p, s, wide, orientation,
+                                                params.end_corner_deg)
+        turning = np.maximum(turning, np.where(wide_sharp, wide_turning, -np.inf))
+        sharp |= wide_sharp
     if not sharp.any():
         return kept
     # One apex per stretch above the threshold: its largest turning.
@@ -1180,6 +1186,25 @@ def _between_end_corners(
         while last < len(pieces) - 1 and runs_along(last + 1):
             last += 1
     return kept[pieces[first][0] : pieces[last][1] + 1]
+
+
+def _sharp_turns(p: FloatArray, s: FloatArray, chord: float, orientation: float,
+                 threshold: float) -> tuple[FloatArray, BoolArray]:
+    """The signed turning (degrees) of the path ``p`` (arc length ``s``) at every point between
+    chords of ``chord`` each side (see :func:`_turning_deg`), and where it is a convex turn
+    above ``threshold`` with more than 1.5 chords of path on both sides: a run ending on a
+    rounded tip turns sharply within its last chord, and keeps it."""
+    back = np.stack((np.interp(s - chord, s, p[:, 0]), np.interp(s - chord, s, p[:, 1])), 1)
+    ahead = np.stack((np.interp(s + chord, s, p[:, 0]), np.interp(s + chord, s, p[:, 1])), 1)
+    a, b = p - back, ahead - p
+    norm = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    cosine = np.einsum("ij,ij->i", a, b) / np.maximum(norm, 1e-12)
+    convex = orientation * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) > 0.0
+    turning = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    turning = np.where(convex, turning, -turning)
+    margin = 1.5 * chord
+    interior = (s >= margin) & (s <= s[-1] - margin) & (norm > 0)
+    return turning, interior & (turning > threshold)
 
 
 def _turning_deg(p: FloatArray, s: FloatArray, i: int, chord: float,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -15,6 +16,7 @@ from perception_synthetic import (
     make_scene,
     mean_error,
     rigid_motion,
+    surface_depth,
 )
 from scipy.spatial.transform import Rotation
 
@@ -534,3 +536,47 @@ def test_a_piece_beyond_a_corner_that_runs_along_the_organ_stays_boundary(span: 
         v = result.boundary_pixels[:, 1]
         assert v.min() < cv - 100, "the upper piece, from its end"
         assert v.max() > cv + 100, "the lower piece, to its end"
+
+
+def _sac_with_a_rounded_end() -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """A sac flat on the liver (its whole outline within 5 mm of it, as a freed or pulled sac
+    lies): attached side straight along v at u = 380, the lower end a square corner, and the
+    upper end met at a corner rounded over three bends of 30 degrees about 4 mm apart (builtin
+    twin seed 124 under the pull: two bends of 29 degrees, 5 mm apart)."""
+    facet = round(FOCAL * 0.004 / 0.1)  # 4 mm at the 100 mm working distance
+    right, top, bottom, left = 380, 110, 420, 260
+    c30, s30 = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+    # Clockwise in the image (v down) from the lower right corner, up the attached side.
+    a = (right, top + facet)
+    b = (a[0] - facet * s30, a[1] - facet * c30)
+    c = (b[0] - facet * c30, b[1] - facet * s30)
+    outline = np.array([(right, bottom), a, b, c, (left, c[1]), (left, bottom)], np.float64)
+    gallbladder = np.zeros((HEIGHT, WIDTH), np.uint8)
+    cv2.fillPoly(gallbladder, [np.round(outline).astype(np.int32)], 1)
+    v_grid, u_grid = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float64)
+    x_n, y_n = (u_grid - WIDTH / 2) / FOCAL, (v_grid - HEIGHT / 2) / FOCAL
+    z = surface_depth(x_n, y_n, 0.1, (0.0, 0.0), 0.0)
+    cloud = np.stack((x_n * z, y_n * z, z), axis=-1)
+    organ = gallbladder.astype(bool)
+    return organ, ~organ, cloud, round(c[0]), round(c[1])
+
+
+def test_an_end_rounded_over_bends_each_under_the_threshold_still_ends_the_interface() -> None:
+    """Builtin twin seed 124: the corner where the sac's end met its attached side turned by
+    29 degrees twice, under the 35-degree threshold at 3 mm chords; the run went on along the
+    free end and the pull read 3 mm of deviation where the boundary had 0.5 mm. Over 6 mm
+    chords the rounded corner turns by 60 degrees and ends the interface."""
+    gallbladder, liver, cloud, end_u, end_v = _sac_with_a_rounded_end()
+    # Both sides lie on the liver; the attached one is given, as the twin's run gives it.
+    result = extract_boundary(gallbladder, liver, None, cloud, BoundaryParams(side="right"))
+    assert result.ok, result.error
+    u, v = result.boundary_pixels[:, 0], result.boundary_pixels[:, 1]
+    assert np.all(u >= end_u), "the attached side"
+    assert not np.any((v <= end_v + 2) & (u < end_u - 10)), "nothing along the upper end"
+    assert result.deviation_mean is not None
+    assert result.deviation_mean < 0.0003, "the straight attached side alone"
+    without = extract_boundary(gallbladder, liver, None, cloud,
+                               BoundaryParams(side="right", end_corner_wide_chord=0.0))
+    assert without.ok, without.error
+    wu, wv = without.boundary_pixels[:, 0], without.boundary_pixels[:, 1]
+    assert np.any((wv <= end_v + 2) & (wu < end_u - 10)), "the 3 mm chords alone go round it"
