@@ -1,0 +1,55 @@
+"""Per Scene, the boundary deviation perception reads against the twin's true one: for a pull
+that will not straighten (docs/status.md, tenth session, builtin seed 124).
+
+Runs the main tree on one seed as the CLI does (`--config config/run.yaml --autonomy full`) up
+to T1 and prints, for every new Scene from T0 on, one line: the time, the Scene's
+`boundary_deviation` and its boundary point count, the twin's `ground_truth.boundary_deviation()`
+(the remaining attachment curve's mean distance from its line) and the grasp tension (N).
+
+    .venv/bin/python scripts/pull_deviation.py --seed 124 --perception builtin --from 18 --to 51
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from main_tree_session import main_tree_session
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--perception", default="builtin", choices=("oracle", "builtin"))
+    parser.add_argument("--from", dest="t0", type=float, default=0.0, help="twin seconds")
+    parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")
+    args = parser.parse_args()
+
+    session = main_tree_session(args.seed, args.perception, args.t1)
+    truth = session.runtime.extras["ground_truth"]
+    seen: list[float] = []
+    metrics_hook = session.runner.on_tick
+
+    def on_tick(runner: Any) -> None:
+        if metrics_hook is not None:
+            metrics_hook(runner)
+        runtime = session.runtime
+        now = runtime.clock.now()
+        scene = runtime.scene
+        if scene is None or now < args.t0 or (seen and scene.stamp == seen[-1]):
+            return
+        seen.append(scene.stamp)
+        read = scene.boundary_deviation
+        print(f"{now:7.1f} perceived "
+              f"{'-' if read is None else f'{read * 1e3:.2f}'} mm "
+              f"({len(scene.boundary_points)} points) true "
+              f"{truth.boundary_deviation() * 1e3:.2f} mm tension {truth.grasp_tension:.2f} N",
+              flush=True)
+
+    session.runner.on_tick = on_tick
+    session.runner.run(max_duration=args.t1)
+    session._close()
+
+
+if __name__ == "__main__":
+    main()
