@@ -172,16 +172,15 @@ class VisualCorrection:
     faulted the run mid-round). A true shift moves the witness alike, and is measured.
 
     A new track (started, restarted after it was lost, or confirmed again after it coasted) is
-    on *probation* until another
-    keypoint or a witness agrees with it, or, with a converged bias, it reads within
-    ``prior_gate`` of where that bias puts its site. On probation it still counts for
-    :meth:`track_state` and joins every consensus, but alone it measures nothing: builtin seeds
-    108, 109 and 112 each faulted when a track restarted on a misread keypoint (the FBF's
-    Center 6.9 and 34 mm off on the tissue between the jaws, a PCH screw 7.2 mm off) was
-    confirmed the moment the good keypoint was lost and was the only sample. The price: a true
-    shift seen by one new keypoint alone is not measured until a second keypoint sees the tool
-    (several new tracks that agree are measured at once); before the bias has converged
-    nothing is on probation.
+    on *probation* until another keypoint or a witness agrees with it, or, with a converged
+    bias, it reads within ``prior_gate`` of where that bias puts its site. On probation it
+    still counts for :meth:`track_state` and joins every consensus, but alone it measures
+    nothing: builtin seeds 108, 109 and 112 each faulted when a track restarted on a misread
+    keypoint (the FBF's Center 6.9 and 34 mm off on the tissue between the jaws, a PCH screw
+    7.2 mm off) was confirmed the moment the good keypoint was lost and was the only sample.
+    The price: a true shift seen by one new keypoint alone is not measured until a second
+    keypoint sees the tool (several new tracks that agree are measured at once); before the
+    bias has converged nothing is on probation.
     """
 
     def __init__(
@@ -215,8 +214,9 @@ class VisualCorrection:
         self.witness_gate = float(witness_gate)
         #: keypoints last seen disagreeing with a consensus (see the class docstring)
         self.suspect: set[str] = set()
-        #: keypoints whose track is new (started or restarted) and has not yet agreed with
-        #: another keypoint or with the converged bias: on probation (see the class docstring)
+        #: keypoints whose track is new (started, restarted, or confirmed again after it
+        #: coasted) and has not yet agreed with another keypoint, a witness or the converged
+        #: bias: on probation (see the class docstring)
         self.probation: set[str] = set()
         self.estimator = KinematicBiasEstimator(params)
         self._stamps: deque[float] = deque(maxlen=history)
