@@ -222,6 +222,9 @@ class VisualCorrection:
         self._stamps: deque[float] = deque(maxlen=history)
         self._poses: deque[Pose] = deque(maxlen=history)
         self._last_scene_stamp: float | None = None
+        #: the residual of the Scene last folded in (None: it measured nothing), which
+        #: :meth:`tracked` reads: the suspect and probation sets change only once per Scene
+        self._scene_residual: FloatArray | None = None
         #: The newest measured vision/kinematics residual (tracked − kinematic), camera frame,
         #: and the Scene stamp it belongs to; what a consistency monitor (DESIGN §8.11) reads.
         self.last_residual: FloatArray | None = None
@@ -245,6 +248,7 @@ class VisualCorrection:
             return self.estimator.estimate
         self._last_scene_stamp = scene.stamp
         residual = self._residual(scene)
+        self._scene_residual = residual
         if residual is None:
             return self.estimator.estimate
         self.last_residual, self.last_residual_stamp = residual, scene.stamp
@@ -393,7 +397,11 @@ class VisualCorrection:
             return None
         if estimate.tip is not None and estimate.tip_state is TrackState.CONFIRMED:
             return np.asarray(estimate.tip, dtype=np.float64)
-        residual = self._residual(scene)
+        # The Scene :meth:`update` folded in is read, not measured again: the metrics call
+        # this after every tick, and a second pass over the same Scene must not move the
+        # suspect and probation sets (on builtin seed 30 it never did, in 3094 Scenes).
+        residual = (self._scene_residual if scene.stamp == self._last_scene_stamp
+                    else self._residual(scene))
         kinematic = self._point_at(scene.stamp, self.anchor_offset)
         if residual is None or kinematic is None:
             return None

@@ -443,3 +443,25 @@ def test_a_track_confirmed_again_after_it_coasted_is_on_probation() -> None:
     c.update(scene(3.2, {"CentralScrew": TrackState.CONFIRMED}))  # read right again
     assert c.last_residual_stamp == pytest.approx(3.2)
     assert "CentralScrew" not in c.probation
+
+
+def test_reading_the_tracked_anchor_does_not_measure_the_scene_again(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The metrics read `tracked` after every tick: it reads what `update` measured of that
+    Scene, so reading cannot move the suspect and probation sets the control loop relies on."""
+    c, driver = converged()
+    hidden = {"LeftScrewTop": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+    driver.stamp = 3.0
+    s = scene(3.0, hidden)
+    c.update(s)
+    assert c.last_residual is not None
+    measured = c.last_residual.copy()
+
+    def measure_again(scene: Scene) -> None:
+        raise AssertionError("the Scene was measured again")
+
+    monkeypatch.setattr(c, "_residual", measure_again)
+    tracked = c.tracked(s)
+    assert tracked is not None
+    anchor = POSE.apply(np.array(PCH["CentralScrew"]))
+    assert np.allclose(tracked, anchor + measured, atol=1e-9)
