@@ -7,7 +7,7 @@ silently ignored line. Quantities accept units, as in tree files (``max_step: 0.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -41,6 +41,12 @@ class ArmConfig(_Strict):
         description="other keypoints rigid in the tool frame, name -> offset, which measure the "
         "bias while the anchor is hidden (default: per tool, executive.visual."
         "DEFAULT_KEYPOINT_OFFSETS, unless anchor_offset is set: then none)",
+    )
+    bias_frame: Literal["camera", "tool"] = Field(
+        default="camera",
+        description="the frame the kinematic bias is a constant translation of: camera (a "
+        "registration error) or tool (an error rigid in the instrument, as the twin's; "
+        "executive.visual.VisualCorrection)",
     )
 
 

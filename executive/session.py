@@ -166,6 +166,7 @@ class Session:
                 track_only=(DEFAULT_TRACK_ONLY.get(arm_config.tool, frozenset())
                             if arm_config.keypoint_offsets is None else ()),
                 enabled=config.visual_correction,
+                bias_frame=arm_config.bias_frame,
             )
             for name, arm_config in config.arms.items()
         }

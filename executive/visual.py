@@ -25,6 +25,7 @@ import bisect
 from collections import deque
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -153,6 +154,16 @@ class VisualCorrection:
             samples within this distance of it decide, metres.
         witness_gate: a lone sample further than this from a confirmed track-only keypoint's
             sample is not believed (it becomes suspect), metres.
+        bias_frame: the frame the bias is constant in. ``camera`` (the default): a translation
+            of the camera frame, as a registration error is. ``tool``: a translation of the
+            tool frame, which turns with the tool, as the twin's bias does (the tool truly is
+            at ``measured_cp ∘ bias``, ``sim/psm.py``) and as an error rigid in the
+            instrument does (tool length, adapter, wrist offsets). Each Scene's samples are
+            taken into the tool frame of the kinematics at the Scene's stamp, and the bias is
+            turned back with the tool's kinematic rotation where it is applied. Builtin seed
+            109 (tenth session): `align` turned the hook, its camera-frame bias went from
+            (-0.8, -2.8, -0.7) to (1.0, 2.8, -0.5) mm, and with no measurement for 16 s the
+            believed tip stayed 3.7 mm off (``scripts/bias_truth.py``).
 
     A keypoint whose sample lay further than ``max_spread`` from a Scene's consensus is
     *suspect*: it gives no sample until a consensus finds it agreeing again or its track is
@@ -197,6 +208,7 @@ class VisualCorrection:
         track_only: Collection[str] = (),
         prior_gate: float = DEFAULT_PRIOR_GATE,
         witness_gate: float = DEFAULT_WITNESS_GATE,
+        bias_frame: Literal["camera", "tool"] = "camera",
     ) -> None:
         self.driver = driver
         self.instrument = instrument
@@ -212,6 +224,9 @@ class VisualCorrection:
         self.track_only = frozenset(track_only)
         self.prior_gate = float(prior_gate)
         self.witness_gate = float(witness_gate)
+        if bias_frame not in ("camera", "tool"):
+            raise ValueError(f"bias_frame must be 'camera' or 'tool', not {bias_frame!r}")
+        self.bias_frame = bias_frame
         #: keypoints last seen disagreeing with a consensus (see the class docstring)
         self.suspect: set[str] = set()
         #: keypoints whose track is new (started, restarted, or confirmed again after it
@@ -251,8 +266,34 @@ class VisualCorrection:
         self._scene_residual = residual
         if residual is None:
             return self.estimator.estimate
-        self.last_residual, self.last_residual_stamp = residual, scene.stamp
+        # The monitor reads the residual in the camera frame whatever frame the bias is in.
+        self.last_residual = self._to_camera(residual, scene.stamp)
+        self.last_residual_stamp = scene.stamp
         return self.estimator.update(residual, np.zeros(3), TrackState.CONFIRMED)
+
+    def _rotation_at(self, stamp: float | None) -> FloatArray:
+        """The kinematic rotation of the tool at ``stamp`` (the nearest in the history; the
+        latest with ``None``), camera frame; the identity when the bias is a camera-frame
+        translation."""
+        if self.bias_frame == "camera" or not self._stamps:
+            return np.eye(3)
+        if stamp is None:
+            return np.asarray(self._poses[-1].rotation, dtype=np.float64)
+        stamps = list(self._stamps)
+        i = min(bisect.bisect_left(stamps, stamp), len(stamps) - 1)
+        if i > 0 and stamp - stamps[i - 1] < stamps[i] - stamp:
+            i -= 1
+        return np.asarray(self._poses[i].rotation, dtype=np.float64)
+
+    def _to_camera(self, bias: FloatArray, stamp: float | None,
+                   rotation: FloatArray | None = None) -> FloatArray:
+        """A vector of the bias frame in the camera frame (at ``stamp``, or with the tool's
+        ``rotation`` when given)."""
+        if self.bias_frame == "camera":
+            return bias
+        turn = self._rotation_at(stamp) if rotation is None else rotation
+        out: FloatArray = turn @ bias
+        return out
 
     def _residual(self, scene: Scene) -> FloatArray | None:
         """``tracked - kinematic`` for this Scene: the consensus of the confirmed keypoints."""
@@ -290,6 +331,10 @@ class VisualCorrection:
                     witnesses.append(sample)
                 else:
                     samples[name] = sample
+        if self.bias_frame == "tool":
+            into_tool = self._rotation_at(scene.stamp).T
+            samples = {name: into_tool @ sample for name, sample in samples.items()}
+            witnesses = [into_tool @ sample for sample in witnesses]
         prior = self.estimator.estimate
         if prior.converged and prior.bias is not None:
             # A suspect read where the converged bias puts its site is read right again: builtin
@@ -371,20 +416,25 @@ class VisualCorrection:
                   if name in self.keypoint_offsets]
         return min(states, key=_STATE_RANK.__getitem__, default=TrackState.LOST)
 
-    def _bias(self) -> FloatArray:
+    def _bias(self, rotation: FloatArray | None = None) -> FloatArray:
+        """The converged bias in the camera frame, for the tool turned by ``rotation`` (its
+        latest kinematic rotation when ``None``; unused for a camera-frame bias)."""
         estimate = self.estimator.estimate
         if not self.enabled or estimate.bias is None or not estimate.converged:
             return np.zeros(3)
-        return np.asarray(estimate.bias, dtype=np.float64)
+        return self._to_camera(np.asarray(estimate.bias, dtype=np.float64), None, rotation)
 
     def true_tip(self) -> Pose:
         """Best estimate of the tool's true pose in the camera frame (kinematics + bias)."""
         measured = self.driver.measured_cp_camera().value
-        return measured.with_position(measured.position + self._bias())
+        return measured.with_position(
+            measured.position + self._bias(np.asarray(measured.rotation, dtype=np.float64)))
 
     def command_for(self, target: Pose) -> Pose:
-        """The kinematic goal that brings the true tool point to ``target``."""
-        return target.with_position(target.position - self._bias())
+        """The kinematic goal that brings the true tool point to ``target`` (a tool-frame
+        bias turned as the tool will stand there: the goal's rotation is the target's)."""
+        return target.with_position(
+            target.position - self._bias(np.asarray(target.rotation, dtype=np.float64)))
 
     def tracked(self, scene: Scene | None) -> FloatArray | None:
         """Where vision measured the anchor in this Scene (not a coast): the anchor's track,
@@ -405,5 +455,5 @@ class VisualCorrection:
         kinematic = self._point_at(scene.stamp, self.anchor_offset)
         if residual is None or kinematic is None:
             return None
-        out: FloatArray = kinematic + residual
+        out: FloatArray = kinematic + self._to_camera(residual, scene.stamp)
         return out

@@ -465,3 +465,82 @@ def test_reading_the_tracked_anchor_does_not_measure_the_scene_again(
     assert tracked is not None
     anchor = POSE.apply(np.array(PCH["CentralScrew"]))
     assert np.allclose(tracked, anchor + measured, atol=1e-9)
+
+
+# A bias rigid in the tool frame (the twin's: the tool truly is at measured_cp ∘ bias) turns
+# with the tool; `bias_frame: tool` estimates it there.
+
+TOOL_BIAS = np.array([0.0, -0.003, 0.0])  # builtin seed 109's hook: 3 mm, mostly across it
+TURNED = Pose(POSE.position, Rotation.from_euler("xyz", [20, -30, 230], degrees=True).as_matrix())
+
+
+@dataclass
+class TurningDriver:
+    """Kinematics that stand at ``pose`` (set by the test)."""
+
+    pose: Pose = POSE
+    stamp: float = 0.0
+
+    def measured_cp_camera(self) -> Any:
+        return Stamped(self.pose, self.stamp)
+
+
+def tool_scene(stamp: float, pose: Pose, visible: dict[str, TrackState]) -> Scene:
+    """Each keypoint where a tool at ``pose ∘ TOOL_BIAS`` (translation only) truly puts it."""
+    truly = Pose(pose.apply(TOOL_BIAS), pose.rotation)
+    tracks = {name: track(name, truly.apply(np.array(PCH[name])), state)
+              for name, state in visible.items()}
+    anchor = tracks.get(TIP_ANCHOR[Instrument.PCH])
+    tip = None if anchor is None or anchor.state is TrackState.LOST else anchor.position
+    estimate = InstrumentEstimate(Instrument.PCH, tracks, tip,
+                                  anchor.state if anchor is not None else TrackState.LOST)
+    return Scene(stamp=stamp, completed=stamp, instruments={"pch": estimate})
+
+
+def converged_at_pose(bias_frame: str) -> tuple[VisualCorrection, TurningDriver]:
+    driver = TurningDriver()
+    c = VisualCorrection(driver, "pch", PCH["CentralScrew"],  # type: ignore[arg-type]
+                         keypoint_offsets=PCH, bias_frame=bias_frame)  # type: ignore[arg-type]
+    seen = {"CentralScrew": TrackState.CONFIRMED, "TipHook": TrackState.CONFIRMED}
+    for i in range(30):
+        driver.stamp = 0.1 * i
+        c.update(tool_scene(0.1 * i, POSE, seen))
+    assert c.state.converged
+    return c, driver
+
+
+def test_a_tool_frame_bias_follows_the_tool_as_it_turns() -> None:
+    """Builtin seed 109: `align` turned the hook and no keypoint measured it for 16 s; a
+    camera-frame bias left the believed tip where the bias had been before the turn."""
+    true_tip = TURNED.apply(TOOL_BIAS)
+    errors = {}
+    for frame in ("tool", "camera"):
+        c, driver = converged_at_pose(frame)
+        driver.pose, driver.stamp = TURNED, 5.0
+        c.record_kinematics()
+        errors[frame] = float(np.linalg.norm(c.true_tip().position - true_tip))
+    assert errors["tool"] < 1e-9
+    assert errors["camera"] > 0.002, "the camera-frame bias stayed behind (3 mm turned 210°)"
+
+
+def test_a_tool_frame_bias_commands_the_goal_as_the_tool_will_stand_there() -> None:
+    c, _ = converged_at_pose("tool")
+    target = Pose(np.array([0.0, 0.01, 0.1]), TURNED.rotation)
+    goal = c.command_for(target)
+    assert np.allclose(Pose(goal.apply(TOOL_BIAS), goal.rotation).position, target.position,
+                       atol=1e-9)
+
+
+def test_with_a_tool_frame_bias_the_monitor_still_reads_the_camera_frame_residual() -> None:
+    c, driver = converged_at_pose("tool")
+    driver.pose, driver.stamp = TURNED, 5.0
+    c.update(tool_scene(5.0, TURNED, {"CentralScrew": TrackState.CONFIRMED,
+                                      "TipHook": TrackState.CONFIRMED}))
+    assert c.last_residual_stamp == 5.0
+    assert c.last_residual is not None
+    assert np.allclose(c.last_residual, TURNED.rotation @ TOOL_BIAS, atol=1e-9)
+
+
+def test_an_unknown_bias_frame_is_refused() -> None:
+    with pytest.raises(ValueError, match="bias_frame"):
+        VisualCorrection(TurningDriver(), "pch", bias_frame="base")  # type: ignore[arg-type]
