@@ -6,7 +6,13 @@ exactly when perception does not (it is the recovery after a failed grasp or a l
 The direction is the tool axis ``along`` at the start (default ``-z``, back up the shaft;
 ``+x`` lifts an FBF aligned by ``align(role: grasp)`` off the surface). Orientation is kept.
 SUCCESS when the measured tip is within ``tolerance`` of the goal; a goal outside the
-workspace fails at the start (``TargetRefused``) with nothing moved.
+workspace fails at the start (``TargetRefused``) with nothing moved — unless ``min_distance`` is
+set: then the goal is shortened to the furthest point along the axis that the workspace
+envelope admits, and the skill fails at the start only when that is under ``min_distance``.
+The motion layer never clamps a goal into the envelope; this is the skill choosing a shorter
+one, and saying so. Builtin twin seed 134 (tenth session): every attachment cut and seen
+separated, the final 10 mm lift of the forceps toward the camera was refused 0.8 mm short of
+the envelope's 40 mm near plane, and the run failed after its dissection had succeeded.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import numpy as np
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field
 
+from executive.errors import TargetRefused
 from executive.geometry import Pose
 from executive.skill import Skill
 from executive.tree.units import Length, Speed
@@ -32,6 +39,11 @@ class RetractParams(BaseModel):
     along: ToolAxis = Field(default="-z", description="tool axis to move along")
     speed: Speed = Field(default=0.01, gt=0, le=0.02)
     tolerance: Length = Field(default=0.0005, gt=0)
+    min_distance: Length | None = Field(
+        default=None, gt=0,
+        description="with it, a goal outside the workspace is shortened to the envelope's "
+        "edge along the axis when at least this far (none: such a goal fails at the start)",
+    )
 
 
 class Retract(Skill[RetractParams]):
@@ -45,16 +57,49 @@ class Retract(Skill[RetractParams]):
         arm = self.arm(self.params.arm)
         start = arm.measured_cp()
         direction = tool_axis(start.rotation, self.params.along)
-        self._goal = Pose(start.position + direction * self.params.distance, start.rotation)
+        self._distance = self.params.distance
+        self._goal = Pose(start.position + direction * self._distance, start.rotation)
+        if self.params.min_distance is not None and not self._admitted(self._goal):
+            self._distance = self._admitted_distance(start, direction)
+            self._goal = Pose(start.position + direction * self._distance, start.rotation)
+            if self._distance < self.params.min_distance:
+                raise TargetRefused(
+                    f"{self.params.arm}: the workspace admits {self._distance * 1e3:.1f} mm "
+                    f"along {self.params.along}, under min_distance "
+                    f"{self.params.min_distance * 1e3:.1f} mm")
         arm.driver.check_target(self._goal)
+
+    def _admitted(self, goal: Pose) -> bool:
+        try:
+            self.arm(self.params.arm).driver.check_target(goal)
+        except TargetRefused:
+            return False
+        return True
+
+    def _admitted_distance(self, start: Pose, direction: np.ndarray) -> float:
+        """The longest move along ``direction`` up to ``distance`` whose goal the workspace
+        admits, by bisection on the driver's own check (the envelope is convex: what it admits
+        along a ray from a point inside is one interval); 0 when the start is outside."""
+        low, high = 0.0, self.params.distance
+        if not self._admitted(Pose(start.position, start.rotation)):
+            return 0.0
+        for _ in range(40):  # 10 mm / 2^40: far below any tolerance
+            middle = 0.5 * (low + high)
+            if self._admitted(Pose(start.position + direction * middle, start.rotation)):
+                low = middle
+            else:
+                high = middle
+        return low
 
     def on_tick(self) -> Status:
         arm = self.arm(self.params.arm)
         here = arm.measured_cp()
         error = float(np.linalg.norm(here.position - self._goal.position))
         if error <= self.params.tolerance:
+            shortened = ("" if self._distance == self.params.distance else
+                         f" (of {self.params.distance * 1e3:.1f} mm: the workspace's edge)")
             return self.succeed(
-                f"retracted {self.params.distance * 1e3:.1f} mm along {self.params.along}"
+                f"retracted {self._distance * 1e3:.1f} mm along {self.params.along}{shortened}"
             )
         arm.servo_cp(self._goal, max_speed=self.params.speed)
         return Status.RUNNING

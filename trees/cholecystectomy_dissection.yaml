@@ -255,6 +255,9 @@ root:
                                 name: look_again
                                 params: {max_age: 300 ms, min_points: 0, new: true}
 
+      # Up to 10 mm each, as far as the workspace admits (at least 2 mm): after a dissection
+      # the forceps can stand within 10 mm of the envelope's near plane (seed 134: separated,
+      # then the lift refused 0.8 mm short of it, and the run failed).
       - parallel:
           name: retract_both_arms
           policy: all
@@ -264,10 +267,12 @@ root:
                 child:
                   skill: retract
                   name: retract_hook
-                  params: {arm: psm1, distance: 10 mm, along: "-z", speed: 10 mm/s}
+                  params: {arm: psm1, distance: 10 mm, along: "-z", speed: 10 mm/s,
+                           min_distance: 2 mm}
             - timeout:
                 duration: 10 s
                 child:
                   skill: retract
                   name: lift_gallbladder
-                  params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
+                  params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s,
+                           min_distance: 2 mm}

@@ -52,6 +52,30 @@ def test_retract_fails_at_once_when_the_goal_leaves_the_workspace() -> None:
     assert not rig.arms["psm1"].servo_goals
 
 
+def test_with_a_minimum_a_retract_stops_at_the_workspaces_edge_and_says_so() -> None:
+    """Builtin twin seed 134: the final lift of the forceps after a successful dissection was
+    refused 0.8 mm short of the envelope, and the run failed."""
+    small = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.03, -0.03, 0.04),
+                                                     max_xyz=(0.03, 0.03, 0.16)))
+    params = {**RETRACT, "distance": "30 mm", "along": "+x", "min_distance": "5 mm"}
+    rig = run(rig_with(one_skill_tree("retract", params), motion_limits=small))
+    assert rig.state is RunState.SUCCEEDED
+    tip = rig.drivers["psm1"].measured_cp_camera().value.position
+    assert abs(tip[0] - 0.03) <= 5e-4, "at the envelope's edge"
+    assert end_of(rig)["detail"] == ("retracted 20.0 mm along +x (of 30.0 mm: the "
+                                     "workspace's edge)")
+
+
+def test_a_retract_the_workspace_admits_less_than_its_minimum_of_fails_at_once() -> None:
+    small = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.03, -0.03, 0.04),
+                                                     max_xyz=(0.03, 0.03, 0.16)))
+    params = {**RETRACT, "distance": "30 mm", "along": "+x", "min_distance": "25 mm"}
+    rig = run(rig_with(one_skill_tree("retract", params), motion_limits=small))
+    assert rig.state is RunState.FAILED
+    assert "admits 20.0 mm along +x, under min_distance 25.0 mm" in end_of(rig)["detail"]
+    assert not rig.arms["psm1"].servo_goals
+
+
 def test_retract_times_out_safely() -> None:
     params = {**RETRACT, "speed": "1 mm/s"}
     rig = run(rig_with(one_skill_tree("retract", params, timeout="1 s")))
