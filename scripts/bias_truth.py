@@ -14,10 +14,11 @@ frame translation turns with the tool; the estimate is a camera-frame translatio
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 import numpy as np
-from main_tree_session import main_tree_session
+from main_tree_session import main_tree_session, run_probed
+
+from executive.session import Session
 
 #: the twin's tool per arm, as the main tree's run config mounts them
 TOOLS = {"psm1": "pch", "psm2": "fbf"}
@@ -34,11 +35,8 @@ def main() -> None:
     session = main_tree_session(args.seed, args.perception, args.t1)
     truth = session.runtime.extras["ground_truth"]
     last = [-np.inf]
-    metrics_hook = session.runner.on_tick
 
-    def on_tick(runner: Any) -> None:
-        if metrics_hook is not None:
-            metrics_hook(runner)
+    def probe(session: Session) -> None:
         runtime = session.runtime
         now = runtime.clock.now()
         if now - last[0] < args.every:
@@ -57,10 +55,7 @@ def main() -> None:
                         f"n={estimate.samples} believed-tip error {error:.1f}")
         print(" | ".join(line), flush=True)
 
-    session.runner.on_tick = on_tick
-    session.runner.run(max_duration=args.t1)
-    session._close()
-
+    run_probed(session, probe, args.t1)
 
 if __name__ == "__main__":
     main()

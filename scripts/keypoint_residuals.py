@@ -15,12 +15,12 @@ lost, tentative, confirmed, coasting; error in mm against `ground_truth.keypoint
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 import numpy as np
-from main_tree_session import main_tree_session
+from main_tree_session import each_new_scene, main_tree_session, run_probed
 
-from perception.scene import KEYPOINTS, Instrument, TrackState
+from executive.session import Session
+from perception.scene import KEYPOINTS, Instrument, Scene, TrackState
 
 #: one letter per track state (coasting and confirmed share their first)
 _LETTER = {TrackState.LOST: "l", TrackState.TENTATIVE: "t", TrackState.CONFIRMED: "c",
@@ -40,20 +40,10 @@ def main() -> None:
     session = main_tree_session(args.seed, args.perception, args.t1)
     truth = session.runtime.extras["ground_truth"]
     names = list(KEYPOINTS[Instrument(args.instrument)])
-    seen: list[float] = []
-    metrics_hook = session.runner.on_tick
 
-    def on_tick(runner: Any) -> None:
-        if metrics_hook is not None:
-            metrics_hook(runner)
-        runtime = session.runtime
-        now = runtime.clock.now()
-        scene = runtime.scene
-        if scene is None or now < args.t0 or (seen and scene.stamp == seen[-1]):
-            return
-        seen.append(scene.stamp)
+    def probe(session: Session, scene: Scene, now: float) -> None:
         true_points = truth.keypoints_3d()[args.instrument]
-        correction = runtime.visual[args.arm]
+        correction = session.runtime.visual[args.arm]
         residual = correction.last_residual
         bias = correction.estimator.estimate.bias
         estimate = scene.instruments.get(args.instrument)
@@ -68,10 +58,7 @@ def main() -> None:
               f"suspect {sorted(correction.suspect)} probation {sorted(correction.probation)} | "
               f"{' '.join(tracks)}", flush=True)
 
-    session.runner.on_tick = on_tick
-    session.runner.run(max_duration=args.t1)
-    session._close()
-
+    run_probed(session, each_new_scene(args.t0, probe), args.t1)
 
 if __name__ == "__main__":
     main()

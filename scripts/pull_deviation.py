@@ -12,9 +12,11 @@ to T1 and prints, for every new Scene from T0 on, one line: the time, the Scene'
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
-from main_tree_session import main_tree_session
+from main_tree_session import each_new_scene, main_tree_session, run_probed
+
+from executive.session import Session
+from perception.scene import Scene
 
 
 def main() -> None:
@@ -27,18 +29,8 @@ def main() -> None:
 
     session = main_tree_session(args.seed, args.perception, args.t1)
     truth = session.runtime.extras["ground_truth"]
-    seen: list[float] = []
-    metrics_hook = session.runner.on_tick
 
-    def on_tick(runner: Any) -> None:
-        if metrics_hook is not None:
-            metrics_hook(runner)
-        runtime = session.runtime
-        now = runtime.clock.now()
-        scene = runtime.scene
-        if scene is None or now < args.t0 or (seen and scene.stamp == seen[-1]):
-            return
-        seen.append(scene.stamp)
+    def probe(session: Session, scene: Scene, now: float) -> None:
         read = scene.boundary_deviation
         print(f"{now:7.1f} perceived "
               f"{'-' if read is None else f'{read * 1e3:.2f}'} mm "
@@ -46,10 +38,7 @@ def main() -> None:
               f"{truth.boundary_deviation() * 1e3:.2f} mm tension {truth.grasp_tension:.2f} N",
               flush=True)
 
-    session.runner.on_tick = on_tick
-    session.runner.run(max_duration=args.t1)
-    session._close()
-
+    run_probed(session, each_new_scene(args.t0, probe), args.t1)
 
 if __name__ == "__main__":
     main()
