@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from main_tree_session import main_tree_session, run_probed
+from main_tree_session import main_tree_session, run_probed, session_arguments
 
 from executive.session import Session
 
@@ -26,9 +26,7 @@ TOOLS = {"psm1": "pch", "psm2": "fbf"}
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, required=True)
-    parser.add_argument("--perception", default="builtin", choices=("oracle", "builtin"))
-    parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")
+    session_arguments(parser, start=False)
     parser.add_argument("--every", type=float, default=1.0, help="twin seconds between lines")
     args = parser.parse_args()
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from main_tree_session import each_new_scene, main_tree_session, run_probed
+from main_tree_session import each_new_scene, main_tree_session, run_probed, session_arguments
 
 from executive.session import Session
 from perception.scene import KEYPOINTS, Instrument, Scene, TrackState
@@ -29,12 +29,9 @@ _LETTER = {TrackState.LOST: "l", TrackState.TENTATIVE: "t", TrackState.CONFIRMED
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, required=True)
+    session_arguments(parser)
     parser.add_argument("--arm", default="psm1")
     parser.add_argument("--instrument", default="pch", choices=[i.value for i in Instrument])
-    parser.add_argument("--perception", default="builtin", choices=("oracle", "builtin"))
-    parser.add_argument("--from", dest="t0", type=float, default=0.0, help="twin seconds")
-    parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")
     args = parser.parse_args()
 
     session = main_tree_session(args.seed, args.perception, args.t1)

@@ -9,6 +9,7 @@ inspect, so the same seed and commit give the same run as the CLI. Imported by
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -64,3 +65,13 @@ def each_new_scene(t0: float, probe: Callable[[Session, Scene, float], None]
         probe(session, scene, now)
 
     return on_tick
+
+
+def session_arguments(parser: argparse.ArgumentParser, *, start: bool = True) -> None:
+    """The arguments every probe takes: ``--seed``, ``--perception``, ``--to`` (twin seconds)
+    and, with ``start``, ``--from``."""
+    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--perception", default="builtin", choices=("oracle", "builtin"))
+    if start:
+        parser.add_argument("--from", dest="t0", type=float, default=0.0, help="twin seconds")
+    parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")

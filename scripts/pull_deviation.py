@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from main_tree_session import each_new_scene, main_tree_session, run_probed
+from main_tree_session import each_new_scene, main_tree_session, run_probed, session_arguments
 
 from executive.session import Session
 from perception.scene import Scene
@@ -21,10 +21,7 @@ from perception.scene import Scene
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, required=True)
-    parser.add_argument("--perception", default="builtin", choices=("oracle", "builtin"))
-    parser.add_argument("--from", dest="t0", type=float, default=0.0, help="twin seconds")
-    parser.add_argument("--to", dest="t1", type=float, required=True, help="twin seconds")
+    session_arguments(parser)
     args = parser.parse_args()
 
     session = main_tree_session(args.seed, args.perception, args.t1)
