@@ -267,32 +267,27 @@ class VisualCorrection:
         if residual is None:
             return self.estimator.estimate
         # The monitor reads the residual in the camera frame whatever frame the bias is in.
-        self.last_residual = self._to_camera(residual, scene.stamp)
+        self.last_residual = self._to_camera(residual, self._rotation_at(scene.stamp))
         self.last_residual_stamp = scene.stamp
         return self.estimator.update(residual, np.zeros(3), TrackState.CONFIRMED)
 
-    def _rotation_at(self, stamp: float | None) -> FloatArray:
-        """The kinematic rotation of the tool at ``stamp`` (the nearest in the history; the
-        latest with ``None``), camera frame; the identity when the bias is a camera-frame
-        translation."""
+    def _rotation_at(self, stamp: float) -> FloatArray:
+        """The kinematic rotation of the tool at ``stamp`` (the nearest in the history),
+        camera frame; the identity when the bias is a camera-frame translation."""
         if self.bias_frame == "camera" or not self._stamps:
             return np.eye(3)
-        if stamp is None:
-            return np.asarray(self._poses[-1].rotation, dtype=np.float64)
         stamps = list(self._stamps)
         i = min(bisect.bisect_left(stamps, stamp), len(stamps) - 1)
         if i > 0 and stamp - stamps[i - 1] < stamps[i] - stamp:
             i -= 1
         return np.asarray(self._poses[i].rotation, dtype=np.float64)
 
-    def _to_camera(self, bias: FloatArray, stamp: float | None,
-                   rotation: FloatArray | None = None) -> FloatArray:
-        """A vector of the bias frame in the camera frame (at ``stamp``, or with the tool's
-        ``rotation`` when given)."""
+    def _to_camera(self, bias: FloatArray, rotation: FloatArray) -> FloatArray:
+        """A vector of the bias frame in the camera frame, for the tool turned by
+        ``rotation``."""
         if self.bias_frame == "camera":
             return bias
-        turn = self._rotation_at(stamp) if rotation is None else rotation
-        out: FloatArray = turn @ bias
+        out: FloatArray = rotation @ bias
         return out
 
     def _residual(self, scene: Scene) -> FloatArray | None:
@@ -416,25 +411,26 @@ class VisualCorrection:
                   if name in self.keypoint_offsets]
         return min(states, key=_STATE_RANK.__getitem__, default=TrackState.LOST)
 
-    def _bias(self, rotation: FloatArray | None = None) -> FloatArray:
-        """The converged bias in the camera frame, for the tool turned by ``rotation`` (its
-        latest kinematic rotation when ``None``; unused for a camera-frame bias)."""
+    def _bias(self, rotation: npt.ArrayLike) -> FloatArray:
+        """The converged bias in the camera frame, for the tool turned by ``rotation`` (unused
+        for a camera-frame bias)."""
         estimate = self.estimator.estimate
         if not self.enabled or estimate.bias is None or not estimate.converged:
             return np.zeros(3)
-        return self._to_camera(np.asarray(estimate.bias, dtype=np.float64), None, rotation)
+        return self._to_camera(np.asarray(estimate.bias, dtype=np.float64),
+                               np.asarray(rotation, dtype=np.float64))
 
     def true_tip(self) -> Pose:
         """Best estimate of the tool's true pose in the camera frame (kinematics + bias)."""
         measured = self.driver.measured_cp_camera().value
         return measured.with_position(
-            measured.position + self._bias(np.asarray(measured.rotation, dtype=np.float64)))
+            measured.position + self._bias(measured.rotation))
 
     def command_for(self, target: Pose) -> Pose:
         """The kinematic goal that brings the true tool point to ``target`` (a tool-frame
         bias turned as the tool will stand there: the goal's rotation is the target's)."""
         return target.with_position(
-            target.position - self._bias(np.asarray(target.rotation, dtype=np.float64)))
+            target.position - self._bias(target.rotation))
 
     def tracked(self, scene: Scene | None) -> FloatArray | None:
         """Where vision measured the anchor in this Scene (not a coast): the anchor's track,
@@ -455,5 +451,5 @@ class VisualCorrection:
         kinematic = self._point_at(scene.stamp, self.anchor_offset)
         if residual is None or kinematic is None:
             return None
-        out: FloatArray = kinematic + self._to_camera(residual, scene.stamp)
+        out: FloatArray = kinematic + self._to_camera(residual, self._rotation_at(scene.stamp))
         return out

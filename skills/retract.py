@@ -81,7 +81,7 @@ class Retract(Skill[RetractParams]):
         admits, by bisection on the driver's own check (the envelope is convex: what it admits
         along a ray from a point inside is one interval); 0 when the start is outside."""
         low, high = 0.0, self.params.distance
-        if not self._admitted(Pose(start.position, start.rotation)):
+        if not self._admitted(start):
             return 0.0
         for _ in range(40):  # 10 mm / 2^40: far below any tolerance
             middle = 0.5 * (low + high)
