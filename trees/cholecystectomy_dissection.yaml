@@ -40,10 +40,13 @@ root:
               name: prepare
               children:
                 # A grasp that tears during the pull (twin seed 20, at 19 mm) ended the run:
-                # open and lift the empty jaws and grasp and pull once more.
+                # open and lift the empty jaws and grasp and pull once more. Three attempts, not
+                # two: builtin seed 133 (tenth evaluation) spent its first on three missed bites
+                # and its second tore at 11.9 mm; a third pulls 2 mm short of the tear
+                # (tear_margin) and may accept the bowed boundary there (grasp_and_pull.yaml).
                 - retry:
                     name: grasp_and_pull_attempts
-                    attempts: 2
+                    attempts: 3
                     recovery:
                       sequence:
                         name: recover_torn_grasp
@@ -203,6 +206,12 @@ root:
                           - condition: separated
                             name: boundary_gone
                             params: {min_points: 3, frames: 1, dissected: {}}
+                    # No tug of the sac here to show what it hides (skills/expose_map.py, built
+                    # and measured in the eleventh session): a tug moves a freed sac off the
+                    # map, and one held by a slack strand too, and putting it back does not put
+                    # the sac back. Builtin seed 133 with it was called separated at 0.91 (one
+                    # link holding 1.3 mm from the map); without it, every attachment cut and
+                    # never confirmed. A false separation is worse than none (docs/skills.md).
                     # The round failed with boundary left (an energy interlock tripped: the
                     # hook strayed more than 2 mm from a boundary that moved as it was cut; the
                     # start could not be reached): energy is already off; back the hook off and

@@ -107,37 +107,57 @@ root:
                           name: grasp_gallbladder
                           params: {arm: psm2, open_angle: 60 deg, close_angle: 0 deg, settle: 0.5 s}
 
-          - timeout:
-              duration: 60 s
-              child:
-                skill: pull_until_linear
-                name: pull_straight
-                params:
-                  arm: psm2
-                  along: "-z"
-                  max_deviation: 0.5 mm
-                  step: $pull_step
-                  # The twin's largest bows (5 mm mean deviation) need 15-20 mm (docs/sim.md).
-                  max_total: 20 mm
-                  settle_frames: 3
-                  # The twin's bows reach 5 mm (seed 3 reads 3.0-3.4 mm before the pull): an
-                  # absolute 3 mm outlier test took no step at all. Above any real bow, and
-                  # perception spikes caught as jumps from the recent median instead.
-                  outlier: 6 mm
-                  outlier_jump: 1.5 mm
-                  # Not every boundary straightens to 0.5 mm: in the twin the deviation bottoms
-                  # out at 0.4-1 mm on many seeds, then rises as the pull goes on. Past its best
-                  # (two steps 0.3 mm above it) or at the cap, the forceps goes back to the best
-                  # pull and accepts it below 1 mm, the re-tension threshold of the rounds, which
-                  # follow the boundary online and do not need it straight. The event says so.
-                  accept_deviation: 1 mm
-                  overshoot: 0.3 mm
-                  overshoot_steps: 2
-                  # Three steps that lowered the best by under 0.05 mm, with that best below
-                  # 1 mm: more tension no longer straightens it and only brings the tear nearer
-                  # (twin seed 20 read 0.57-0.60 mm for six steps and tore at 19 mm).
-                  plateau_steps: 3
-                  plateau_gain: 0.05 mm
-                  # A grasp that tore here is pulled 2 mm less far on the next attempt (twin
-                  # seed 83 tore twice at 19-20 mm): the same tissue tears at the same tension.
-                  tear_margin: 2 mm
+          # The pull that cannot bring the boundary under 1 mm while the grasp holds leaves the
+          # forceps at its best pull (the cap, or past its best): accept a bowed boundary there
+          # rather than fail the task, and say so. The rounds follow the boundary online (1 cm
+          # lookahead, 60 deg cone) and do not need it straight. Builtin twin seed 127 (tenth
+          # evaluation): capped at 20 mm while still straightening, 1.25 mm at its best (truly
+          # 1.49 mm, 0.72 N of the 1.2 N tear), and the run failed with nothing cut. Not on a
+          # torn grasp (`holding`), and not above 2.5 mm, under the paper's 3 mm outlier.
+          - selector:
+              name: tension_or_best_pull
+              memory: true
+              children:
+                - timeout:
+                    duration: 60 s
+                    child:
+                      skill: pull_until_linear
+                      name: pull_straight
+                      params:
+                        arm: psm2
+                        along: "-z"
+                        max_deviation: 0.5 mm
+                        step: $pull_step
+                        # The twin's largest bows (5 mm mean deviation) need 15-20 mm (docs/sim.md).
+                        max_total: 20 mm
+                        settle_frames: 3
+                        # The twin's bows reach 5 mm (seed 3 reads 3.0-3.4 mm before the pull): an
+                        # absolute 3 mm outlier test took no step at all. Above any real bow, and
+                        # perception spikes caught as jumps from the recent median instead.
+                        outlier: 6 mm
+                        outlier_jump: 1.5 mm
+                        # Not every boundary straightens to 0.5 mm: in the twin the deviation bottoms
+                        # out at 0.4-1 mm on many seeds, then rises as the pull goes on. Past its best
+                        # (two steps 0.3 mm above it) or at the cap, the forceps goes back to the best
+                        # pull and accepts it below 1 mm, the re-tension threshold of the rounds, which
+                        # follow the boundary online and do not need it straight. The event says so.
+                        accept_deviation: 1 mm
+                        overshoot: 0.3 mm
+                        overshoot_steps: 2
+                        # Three steps that lowered the best by under 0.05 mm, with that best below
+                        # 1 mm: more tension no longer straightens it and only brings the tear nearer
+                        # (twin seed 20 read 0.57-0.60 mm for six steps and tore at 19 mm).
+                        plateau_steps: 3
+                        plateau_gain: 0.05 mm
+                        # A grasp that tore here is pulled 2 mm less far on the next attempt (twin
+                        # seed 83 tore twice at 19-20 mm): the same tissue tears at the same tension.
+                        tear_margin: 2 mm
+                - sequence:
+                    name: accept_bowed_boundary
+                    children:
+                      - condition: holding
+                        name: still_holding
+                        params: {arm: psm2}
+                      - condition: boundary_linear
+                        name: bowed_but_followable
+                        params: {max_deviation: 2.5 mm}

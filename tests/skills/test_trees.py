@@ -30,7 +30,9 @@ PER_SAGITTA = float(make_scene(0.0, shape="curved", sagitta=0.001).boundary_devi
 class Tissue:
     """Boundary bow from the forceps' pull; cut where the energised hook dwells."""
 
-    def __init__(self) -> None:
+    def __init__(self, bow: float = 0.0015, floor: float = 0.0002) -> None:
+        self.bow = bow  # the deviation before the pull, metres
+        self.floor = floor  # the least the pull can bring it to
         self.cut: set[int] = set()
         self.dwell = np.zeros(20)
         self.last_t = 0.0
@@ -41,7 +43,7 @@ class Tissue:
         pulled = 0.0
         if rig is not None and rig.arms["psm2"].jaw.holding_tissue:
             pulled = max(0.0, self.grasp_y - float(camera_tip(rig, "psm2")[1]))
-        deviation = max(0.0015 - 0.25 * pulled, 0.0002)
+        deviation = max(self.bow - 0.25 * pulled, self.floor)
         scene = make_scene(t, shape="curved", sagitta=deviation / PER_SAGITTA, latency=LATENCY)
         points = self.points = scene.boundary_points
         dt, self.last_t = max(0.0, t - self.last_t), t
@@ -56,8 +58,8 @@ class Tissue:
         return dataclasses.replace(scene, boundary_points=points[keep])
 
 
-def rig_for(name: str) -> tuple[Rig, Tissue]:
-    tissue = Tissue()
+def rig_for(name: str, tissue: Tissue | None = None) -> tuple[Rig, Tissue]:
+    tissue = tissue or Tissue()
     live = LiveScenes(tissue)
     loaded = load_tree(TREES / name, skills=registry.skills, conditions=registry.conditions)
     assert not loaded.warnings, loaded.warnings
@@ -76,6 +78,49 @@ def test_grasp_and_pull_tree_grasps_and_straightens_the_boundary() -> None:
     assert pulled[-1]["detail"].startswith("boundary linear")
     assert rig.runtime.scene is not None
     assert (rig.runtime.scene.boundary_deviation or 1.0) < 0.0005
+
+
+def outcomes(rig: Rig, node_suffix: str) -> list[str]:
+    """The terminal statuses a node reached, in order (composites and conditions log no end)."""
+    return [e["new"] for e in rig.named("node.status")
+            if str(e["node"]).endswith(node_suffix) and e["new"] in ("SUCCESS", "FAILURE")]
+
+
+def test_a_boundary_that_stays_bowed_under_the_pull_is_accepted_at_the_best_pull() -> None:
+    """Builtin twin seed 127: capped at 20 mm while still straightening, 1.25 mm at its best;
+    the rounds follow the boundary online, so a bowed boundary with the grasp holding goes on."""
+    rig, _ = rig_for("grasp_and_pull.yaml", Tissue(bow=0.0015, floor=0.0014))
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=3000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    pulled = [e for e in rig.named("node.end") if e["node"].endswith("pull_straight")]
+    assert pulled[-1]["reason"] == "failed"
+    assert "back at the best pull" in pulled[-1]["detail"]
+    assert outcomes(rig, "accept_bowed_boundary") == ["SUCCESS"]
+    assert rig.runtime.scene is not None
+    assert 0.0013 < (rig.runtime.scene.boundary_deviation or 0.0) < 0.0025
+
+
+def test_a_boundary_bowed_beyond_what_the_rounds_follow_fails_the_pull() -> None:
+    rig, _ = rig_for("grasp_and_pull.yaml", Tissue(bow=0.0035, floor=0.003))
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=3000)
+    assert rig.state is RunState.FAILED
+    # checked against the 2.5 mm bound, and refused, on every grasp attempt's pull
+    assert outcomes(rig, "bowed_but_followable") == ["FAILURE"]
+    assert "cap reached, back at the best pull" in rig.supervisor.reason
+
+
+def test_a_torn_grasp_is_not_accepted_as_a_bowed_boundary() -> None:
+    rig, _ = rig_for("grasp_and_pull.yaml", Tissue(bow=0.0015, floor=0.0014))
+    rig.start()
+    rig.tick_until(lambda r: any(e["node"].endswith("pull_straight")
+                                 for e in r.named("node.start")), max_ticks=1500)
+    rig.arms["psm2"].jaw.holding_tissue = False  # the grasp tears during the pull
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=3000)
+    assert rig.state is RunState.FAILED
+    assert outcomes(rig, "still_holding") == ["FAILURE"]
+    assert outcomes(rig, "bowed_but_followable") == []  # never asked
 
 
 def test_grasp_and_pull_retries_a_missed_grasp_through_its_recovery() -> None:
