@@ -149,7 +149,7 @@ class ExposeMap(Skill[ExposeMapParams]):
         self._not_before = 0.0
         self._tugged = 0.0
         arm = self.arm(p.arm)
-        problem = self._grasp_problem(arm)
+        problem = self._grasp_problem(arm, "nothing held to tug")
         if problem is not None:
             self._outcome = (False, problem)
             return
@@ -194,13 +194,14 @@ class ExposeMap(Skill[ExposeMapParams]):
         return (state.covered > self.params.dissected.max_covered
                 or state.in_place >= self.params.min_points)
 
-    def _grasp_problem(self, arm: ArmHandle) -> str | None:
+    def _grasp_problem(self, arm: ArmHandle, lost: str) -> str | None:
+        """Why the grasp cannot be relied on (``lost``, then the jaw, when it holds nothing)."""
         reading = read_jaw(arm)
         stale = jaw_age_problem(reading, self.now(), arm.limits.max_kinematic_age)
         if stale is not None:
             return f"cannot check the grasp: {stale}"
         if grasp_lost(reading, self.params.closed_below, self.params.min_effort):
-            return f"nothing held to tug: {reading.describe()}"
+            return f"{lost}: {reading.describe()}"
         return None
 
     def _look(self) -> tuple[MapState | None, str]:
@@ -222,10 +223,9 @@ class ExposeMap(Skill[ExposeMapParams]):
             return self.succeed(said) if ok else self.fail(said)
         p = self.params
         arm = self.arm(p.arm)
-        problem = self._grasp_problem(arm)
+        problem = self._grasp_problem(arm, "grasp lost while exposing the map")
         if problem is not None:
-            return self.fail(f"grasp lost while exposing the map: {problem}"
-                             if problem.startswith("nothing held") else problem)
+            return self.fail(problem)
         if self._phase in ("tug", "return"):
             if self._goal.distance_to(arm.measured_cp()) > p.tolerance:
                 arm.servo_cp(self._goal, max_speed=p.speed)
@@ -258,7 +258,7 @@ class ExposeMap(Skill[ExposeMapParams]):
         if not self._over_map(state):
             # Not kept: a sac held by one slack strand comes off the map as a freed one does
             # (builtin twin seed 107: kept, the run was called separated with one attachment
-            # of 11 holding). Back where it was, the map sees what it saw before the tug.
+            # of 11 holding). Going back moves the forceps, not necessarily the sac (133).
             return self._back(f"{tug}: the sac came off the map ({state.describe()}; before: "
                               f"{self._before.describe()}), as a freed sac or one held by a "
                               f"slack strand would: not kept")
