@@ -62,6 +62,10 @@ arms:
     move_speed: "20 mm/s"
     move_angular_speed: "45 deg/s"
     jaw_lag: "30 ms"
+    # measured_cf: the grasped tissue's load on the jaws, N per component (1 sigma). A sensor
+    # at the tool's shaft resolves this; the dVRK's estimate from joint efforts does not
+    # (docs/sim.md, "Forces").
+    force_noise: 0.005
   psm1:                           # right arm, dissecting
     tool: pch
     base_offset: ["90 mm", "30 mm", "110 mm"]
@@ -76,6 +80,7 @@ arms:
     move_speed: "20 mm/s"
     move_angular_speed: "45 deg/s"
     jaw_lag: "30 ms"
+    force_noise: 0.005            # the hook holds nothing: its measured_cf is noise alone
 camera:
   width: 640
   height: 512

@@ -46,7 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
 from executive.clock import Clock
-from executive.devices.interfaces import Arm, OperatingState, Stamped
+from executive.devices.interfaces import Arm, OperatingState, Stamped, Wrench
 from executive.errors import CommandInhibited, TargetRefused
 from executive.events import EventSink
 from executive.geometry import Pose
@@ -253,6 +253,12 @@ class ArmDriver:
         """The arm's measured tool-tip pose, in the camera frame, with its stamp."""
         measured = self._arm.measured_cp()
         return Stamped(self.to_camera(measured.value), measured.stamp)
+
+    def measured_cf_camera(self) -> Stamped[Wrench]:
+        """The wrench the environment exerts on the tool tip (CRTK ``measured_cf``), its axes
+        turned into the camera frame, with its stamp."""
+        measured = self._arm.measured_cf()
+        return Stamped(measured.value.rotated(self._T_camera_base.rotation), measured.stamp)
 
     def setpoint_cp_camera(self) -> Stamped[Pose]:
         setpoint = self._arm.setpoint_cp()

@@ -139,6 +139,9 @@ class ArmConfig(_Model):
     move_speed: Speed = 0.02
     move_angular_speed: AngularSpeed = 0.8
     jaw_lag: Duration = 0.03
+    #: standard deviation of each ``measured_cf`` force component, N (the twin reports the
+    #: grasped tissue's load exactly otherwise; a dVRK's estimate from joint efforts is worse)
+    force_noise: float = Field(0.005, ge=0.0)
     #: home position of the tool tip relative to the gallbladder centre, world frame
     home_offset: tuple[Length, Length, Length] = (0.0, 0.0, 0.03)
 

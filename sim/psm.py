@@ -10,6 +10,10 @@ the world places where this model says the tool really is.
   the same amount, as an uncalibrated dVRK does.
 * ``servo_cp`` sets the goal; the kinematic pose tracks it with a first-order lag within
   velocity limits. ``move_cp`` interpolates the setpoint (linear position, slerp rotation).
+* ``measured_cf`` reports the load the world puts on the tool (:meth:`SimPSM.set_load_source`:
+  for the FBF, the grasped tissue's pull on the jaws) in the base frame, with seeded noise of
+  ``force_noise`` per reading, drawn from a generator of its own so that reading forces never
+  changes a run's course.
 * Fault hooks for tests: :meth:`SimPSM.inject_fault` (``"fault"`` drops to FAULT, ``"stale"``
   stops updating measurement stamps, ``"freeze"`` stops motion while still reporting).
 """
@@ -17,6 +21,7 @@ the world places where this model says the tool really is.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -24,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation, Slerp
 
-from executive.devices.interfaces import ArmStatus, OperatingState, Stamped
+from executive.devices.interfaces import ArmStatus, OperatingState, Stamped, Wrench
 from executive.geometry import Pose
 from sim.config import ArmConfig
 from sim.instruments import SHAFT_HALF_LENGTH, shaft_back
@@ -171,6 +176,7 @@ class SimPSM:
         home_in_base: Pose,
         rng: np.random.Generator,
         clock: _Now,
+        force_rng: np.random.Generator | None = None,
     ) -> None:
         self._name = name
         self._config = config
@@ -192,6 +198,9 @@ class SimPSM:
         self._stamp = clock.now()
         self._noise = np.zeros(6)
         self._measured_cache: Pose | None = None
+        self._load_source: Callable[[], npt.NDArray[np.float64]] | None = None
+        self._force_rng = force_rng if force_rng is not None else np.random.default_rng(0)
+        self._force_cache: tuple[float, Wrench] | None = None
         limits = FBF_LIMITS if self._tool == "fbf" else PCH_LIMITS
         self._jaw = SimJaw(self, limits, config.jaw_lag)
 
@@ -234,6 +243,20 @@ class SimPSM:
 
     def measured_js(self) -> Stamped[npt.NDArray[np.float64]]:
         return Stamped(self._joints(self._kinematic), self._stamp)
+
+    def measured_cf(self) -> Stamped[Wrench]:
+        """The world's load on the tool tip, base frame, with noise; one draw per measurement
+        (a frozen or stale arm repeats its last reading, as its other measurements do)."""
+        stamp = self._stamp
+        if self._force_cache is not None and (self._force_cache[0] == stamp
+                                              or self._stale or self._frozen):
+            return Stamped(self._force_cache[1], self._force_cache[0])
+        world = np.zeros(3) if self._load_source is None else self._load_source()
+        force = self.base_in_world.rotation.T @ world
+        force = force + self._force_rng.normal(0.0, self._config.force_noise, 3)
+        wrench = Wrench(np.asarray(force, dtype=np.float64), np.zeros(3))
+        self._force_cache = (stamp, wrench)
+        return Stamped(wrench, stamp)
 
     def servo_cp(self, goal: Pose) -> Pose:
         if self._state is not OperatingState.ENABLED:
@@ -286,6 +309,12 @@ class SimPSM:
         self._state, self._homed = state, homed
 
     # ------------------------------------------------------------------ world side
+    def set_load_source(self, source: Callable[[], npt.NDArray[np.float64]] | None) -> None:
+        """Where :meth:`measured_cf` reads the force (world frame, N) the world exerts on the
+        tool now; torques are not modelled (reported as zero)."""
+        self._load_source = source
+        self._force_cache = None
+
     @property
     def true_pose(self) -> Pose:
         """Where the tool really is, base frame."""

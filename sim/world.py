@@ -138,7 +138,7 @@ class SimWorld:
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA2]))
         self.arms: dict[str, SimPSM] = {}
         centre = self.anatomy.centre
-        for name, arm_config in self.config.arms.items():
+        for index, (name, arm_config) in enumerate(self.config.arms.items()):
             rcm = centre + np.asarray(arm_config.base_offset)
             base_rot = Rotation.from_euler("zx", [arm_config.base_yaw, arm_config.base_tilt])
             base = Pose(rcm, base_rot.as_matrix())
@@ -150,10 +150,13 @@ class SimWorld:
             x /= np.linalg.norm(x)
             home_rot = np.column_stack([x, np.cross(z, x), z])
             home = base.inverse() @ Pose(home_world, home_rot)
+            # measured_cf's noise has its own stream: reading forces never changes the course
+            force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xCF, index]))
             self.arms[name] = SimPSM(
-                name.upper(), arm_config, base, home, rng, self._clock
+                name.upper(), arm_config, base, home, rng, self._clock, force_rng
             )
         self._arm_by_tool = {arm.tool: arm for arm in self.arms.values()}
+        self.fbf.set_load_source(self.grasp_load)
         self.energy_unit = SimEnergyUnit(self._clock.now, self.config.esu.keep_alive_timeout)
 
         self.attached = np.ones(len(self.anatomy.boundary), dtype=bool)
@@ -338,6 +341,15 @@ class SimWorld:
             raise RuntimeError("constraint rows are not laid out as expected")
         return np.asarray(d.efc_force[rows].reshape(-1, 3).sum(axis=0), dtype=np.float64)
 
+    def grasp_load(self) -> FloatArray:
+        """The force (world, N) the grasped tissue exerts on the FBF's jaws; zero when nothing
+        is grasped. Each grasp equality pulls its vertex (body1) toward the jaws (body2) with
+        its constraint force, and the jaws with the opposite one."""
+        with self.lock:
+            if not self.grasped:
+                return np.zeros(3)
+            return -self.equality_force(self.grasp_eq[list(self.grasped)])
+
     def _update_tension(self, dt: float) -> None:
         if not self.grasped:
             return
@@ -412,6 +424,14 @@ class SimWorld:
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
         if record:
             self.cut_events.append(CutEvent(self.time, k, where.copy()))
+
+    def cut_attachment(self, k: int) -> None:
+        """Release attachment ``k`` as the hook would, where its strand leaves the sac; for
+        test set-ups (a state several rounds of a task would reach)."""
+        with self.lock:
+            if self.attached[k]:
+                vertex = self.data.xpos[self.vertex_bodies[self.anatomy.boundary[k]]]
+                self._cut(k, np.asarray(vertex, dtype=np.float64).copy())
 
     def attachment_holds(self, k: int) -> bool:
         """Whether attachment ``k``'s physics is still on (its equality or its link's limit)."""

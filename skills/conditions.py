@@ -14,7 +14,8 @@ guards on every tick, returning the values it decided on so a trip in the audit 
   while the gallbladder runs out of the image (what lies beyond may be attached), unless the
   map was made with both ends of the interface in view; or,
   with ``traction_key``, the last traction check (:mod:`skills.traction_check`) found the edge
-  free.
+  free; or, where that verdict was felt (:mod:`skills.feel_traction`: nothing pulls the forceps
+  back), free while the map shows no boundary that may be attached.
 * ``attached_boundary(min_points, dissected)`` — the fresh Scene shows at least ``min_points``
   boundary points that may still be attached: something left to cut.
 * ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
@@ -154,7 +155,8 @@ class Separated(Condition[SeparatedParams]):
 
     def check(self, runtime: Runtime) -> ConditionResult:
         tug = self._traction(runtime)
-        if tug is not None and tug.get("free") is True:
+        felt = tug is not None and tug.get("by") == "load"
+        if tug is not None and tug.get("free") is True and not felt:
             return ConditionResult(True, values={"traction": dict(tug)})
         scene, problem = _fresh(runtime, self.params.max_age)
         if problem is not None or scene is None:
@@ -206,6 +208,23 @@ class Separated(Condition[SeparatedParams]):
         cut_off = gallbladder_cut_off(scene)
         excused = evidence is not None and dissection is not None and dissection.interface_in_view
         gone = gone and (cut_off == 0 or excused)
+        # Felt free (skills.feel_traction): nothing pulls the forceps back, beyond the image's
+        # edge or under the sac either. That stands in for seeing the liver bare where the sac
+        # now lies, not for the view: boundary that may be attached must still show nowhere,
+        # or the rounds go on.
+        if (felt and tug is not None and tug.get("free") is True and evidence is not None
+                and evidence.remaining < self.params.min_points
+                and evidence.in_place < self.params.min_points):
+            return ConditionResult(True, values={
+                    "traction": dict(tug), "attached_points": evidence.remaining,
+                    "boundary_in_place": evidence.in_place})
+        # Felt held, and nothing cut since (skills.feel_traction): something still pulls the
+        # sac back, whatever the view shows (a strand with slack holds a sac drawn off the map).
+        current = dissection if dissection is not None else dissection_of(runtime)
+        cut_now = 0 if current is None else int(current.cut.shape[0])
+        felt_held = (felt and tug is not None and tug.get("free") is False
+                     and tug.get("cut") == cut_now)
+        gone = gone and not felt_held
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
             self._count = self._count + 1 if gone else 0
@@ -218,6 +237,11 @@ class Separated(Condition[SeparatedParams]):
                           boundary_in_place=evidence.in_place)
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
+        if felt_held and tug is not None:
+            return ConditionResult(
+                False, f"felt held at {float(tug.get('t', 0.0)):.1f} s (the load rose "
+                f"{float(tug.get('rise_n', 0.0)):.3f} N over {tug.get('tug_mm')} mm) and nothing "
+                "cut since", values)
         if cut_off and not excused:
             return ConditionResult(
                 False, f"the gallbladder runs out of the image ({cut_off} px at its edge): "
@@ -232,7 +256,9 @@ class Separated(Condition[SeparatedParams]):
                 f"{self.params.frames} consecutive Scenes", values)
         hidden_note = (f"; {100 * hidden:.0f} % of the contour hidden by instruments"
                        if hidden > self.params.max_occluded else "")
-        if tug is not None:
+        if felt and tug is not None:
+            held = f"; the last tug felt it {'free' if tug.get('free') else 'held'}"
+        elif tug is not None:
             held = f"; the last tug found it held ({tug.get('fraction')} of the tug)"
         elif self.params.traction_key is not None:
             held = f"; no traction verdict under {self.params.traction_key!r} yet"

@@ -120,7 +120,7 @@ root:
               # came; the map asks whether anything that may be attached is left.
               until:
                 condition: separated
-                params: {min_points: 3, frames: 3, dissected: {}}
+                params: {min_points: 3, frames: 3, dissected: {}, traction_key: traction}
               # Passes that find nothing left to cut end at once; the count bounds the looks
               # as well as the rounds (seed 46 was seen separated at pass 15 of 15; seed 83,
               # separated in the twin, had 2 of its 3 confirming looks when pass 25 of 25 ended).
@@ -206,12 +206,36 @@ root:
                           - condition: separated
                             name: boundary_gone
                             params: {min_points: 3, frames: 1, dissected: {}}
-                    # No tug of the sac here to show what it hides (skills/expose_map.py, built
-                    # and measured in the eleventh session): a tug moves a freed sac off the
-                    # map, and one held by a slack strand too, and putting it back does not put
-                    # the sac back. Builtin seed 133 with it was called separated at 0.91 (one
-                    # link holding 1.3 mm from the map); without it, every attachment cut and
-                    # never confirmed. A false separation is worse than none (docs/skills.md).
+                    # Nothing that may be attached shows, yet the liver is not seen bare where
+                    # the boundary was: the sac may lie over it, freed or held by a strand with
+                    # slack (builtin seeds 133, 136, 143, 145: every attachment cut, never
+                    # called separated). Feel it: tug the held sac and read the forceps' load
+                    # (skills/feel_traction.py); nothing pulling back is separation, where the
+                    # map still shows nothing attached. A held verdict is not felt again until
+                    # more has been cut. No tug to *look* under the sac (skills/expose_map.py):
+                    # a tug moves a freed sac off the map and one held by a slack strand too,
+                    # so sight cannot tell them apart (builtin 133 was called separated at 0.91).
+                    - sequence:
+                        name: feel_separation
+                        children:
+                          - invert:
+                              child:
+                                condition: attached_boundary
+                                name: nothing_attached_shows
+                                params: {min_points: 3, max_age: 300 ms}
+                          - condition: holding
+                            name: sac_held
+                            params: {arm: psm2}
+                          - timeout:
+                              duration: 40 s
+                              child:
+                                skill: feel_traction
+                                name: feel_for_attachment
+                                params: {arm: psm2}
+                          - condition: separated
+                            name: felt_free
+                            params: {min_points: 3, frames: 1, dissected: {},
+                                     traction_key: traction}
                     # The round failed with boundary left (an energy interlock tripped: the
                     # hook strayed more than 2 mm from a boundary that moved as it was cut; the
                     # start could not be reached): energy is already off; back the hook off and

@@ -1,11 +1,11 @@
 """Hardware interfaces, following CRTK names and semantics.
 
 An :class:`Arm` is what a dVRK PSM offers through CRTK (``measured_cp``, ``setpoint_cp``,
-``servo_cp``, ``move_cp``, ``measured_js``, ``jaw``, ``operating_state``), in the arm's own base
-frame. Every query returns its value with the timestamp of the measurement, so freshness can be
-checked rather than assumed. ``servo_cp`` is an unchecked direct goal on the dVRK: the
-executive's :class:`executive.motion.ArmDriver` converts camera-frame targets, clamps each step
-and refuses out-of-envelope targets before anything reaches an Arm.
+``servo_cp``, ``move_cp``, ``measured_js``, ``measured_cf``, ``jaw``, ``operating_state``), in
+the arm's own base frame. Every query returns its value with the timestamp of the measurement,
+so freshness can be checked rather than assumed. ``servo_cp`` is an unchecked direct goal on
+the dVRK: the executive's :class:`executive.motion.ArmDriver` converts camera-frame targets,
+clamps each step and refuses out-of-envelope targets before anything reaches an Arm.
 
 An :class:`EnergyUnit` is the electrosurgical unit behind its switch (the Arduino). Nothing but
 :class:`executive.energy.EnergyController` may call ``on``.
@@ -41,6 +41,25 @@ class OperatingState(str, enum.Enum):
     ENABLED = "ENABLED"
     PAUSED = "PAUSED"
     FAULT = "FAULT"
+
+
+@dataclass(frozen=True)
+class Wrench:
+    """A Cartesian wrench (CRTK ``measured_cf``): force (N) and torque (N·m), each a 3-vector,
+    in the frame of whoever returns it (an :class:`Arm`: its base frame)."""
+
+    force: npt.NDArray[np.float64]
+    torque: npt.NDArray[np.float64]
+
+    @classmethod
+    def zero(cls) -> Wrench:
+        return cls(np.zeros(3), np.zeros(3))
+
+    def rotated(self, rotation: npt.NDArray[np.float64]) -> Wrench:
+        """The same wrench about the same point, expressed in a frame rotated by ``rotation``
+        (the matrix taking this frame's coordinates into the new one's)."""
+        return Wrench(np.asarray(rotation @ self.force, dtype=np.float64),
+                      np.asarray(rotation @ self.torque, dtype=np.float64))
 
 
 @dataclass(frozen=True)
@@ -112,6 +131,13 @@ class Arm(Protocol):
 
     def measured_js(self) -> Stamped[npt.NDArray[np.float64]]:
         """Measured joint positions."""
+        ...
+
+    def measured_cf(self) -> Stamped[Wrench]:
+        """The wrench the environment exerts on the tool tip, base frame (CRTK
+        ``spatial/measured_cf``). A dVRK PSM has no force sensor: it estimates this from its
+        joint efforts, with an offset that drifts with the pose, so compare readings taken
+        during one short motion rather than one reading against zero."""
         ...
 
     def servo_cp(self, goal: Pose) -> Pose:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ from executive.devices.interfaces import (
     EnergyState,
     OperatingState,
     Stamped,
+    Wrench,
 )
 from executive.geometry import Pose
 
@@ -170,6 +172,9 @@ class FakeArm:
       :meth:`freeze` (measurements stop updating — pose and stamp — as when the CRTK stream
       stalls). Commands received while not ENABLED are recorded with ``accepted=False`` and
       change nothing, as on the dVRK.
+    * ``load`` is the environment: given the tool's true pose it returns the wrench on the tip
+      (base frame) that ``measured_cf`` reports, e.g. a spring to an anchor for tissue that is
+      held, a constant for tissue that slides; without it ``measured_cf`` reads zero.
 
     Args:
         clock: stamps and lag integration.
@@ -180,6 +185,7 @@ class FakeArm:
         bias: kinematic bias applied to ``measured_cp``.
         homed: readiness flag.
         joints: measured joint positions to report.
+        load: the wrench the environment exerts at a true tool pose (``measured_cf``).
     """
 
     def __init__(
@@ -194,6 +200,7 @@ class FakeArm:
         bias: Pose | None = None,
         homed: bool = True,
         joints: npt.ArrayLike = (0.0, 0.0, 0.12, 0.0, 0.0, 0.0),
+        load: Callable[[Pose], Wrench] | None = None,
     ) -> None:
         if lag is not None and lag <= 0:
             raise ValueError(f"lag is a time constant and must be > 0, got {lag}")
@@ -213,6 +220,7 @@ class FakeArm:
         self._joints = np.asarray(joints, dtype=np.float64)
         self.lag = lag
         self.bias = bias if bias is not None else Pose.identity()
+        self.load = load
         self.commands: list[ArmCommand] = []
 
     # ---------------------------------------------------------------- Arm protocol
@@ -249,6 +257,16 @@ class FakeArm:
         with self._lock:
             stamp = self._frozen[1] if self._frozen is not None else self._clock.now()
             return Stamped(self._joints.copy(), stamp)
+
+    def measured_cf(self) -> Stamped[Wrench]:
+        with self._lock:
+            if self._frozen is not None:
+                pose, stamp = self._frozen
+            else:
+                self._advance()
+                pose, stamp = self._kinematic, self._clock.now()
+        wrench = Wrench.zero() if self.load is None else self.load(self.bias.inverse() @ pose)
+        return Stamped(wrench, stamp)
 
     def servo_cp(self, goal: Pose) -> Pose:
         return self._command("servo_cp", goal)

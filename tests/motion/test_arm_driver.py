@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from executive.devices.interfaces import Wrench
 from executive.errors import CommandInhibited, TargetRefused
 from executive.geometry import Pose
 from executive.motion import ArmDriver, MotionLimits, WorkspaceEnvelope
@@ -60,6 +61,20 @@ def test_measurements_come_back_in_the_camera_frame(driver: ArmDriver, clock: Ma
     clock.advance(0.25)
     measured = driver.measured_cp_camera()
     np.testing.assert_allclose(measured.value.position, START_CAMERA.position, atol=1e-12)
+    assert measured.stamp == 0.25
+
+
+def test_the_measured_wrench_comes_back_with_camera_axes(clock: ManualClock) -> None:
+    # 0.2 N along the base's x: the camera frame sees it along its own x turned by the
+    # registration (a half turn about x keeps x; a wrench has no position to move)
+    push = Wrench(np.array([0.2, 0.0, 0.0]), np.array([0.0, 0.01, 0.0]))
+    driver = ArmDriver(FakeArm(clock, load=lambda pose: push), T_BASE_CAMERA, clock)
+    clock.advance(0.25)
+    measured = driver.measured_cf_camera()
+    rotation = T_BASE_CAMERA.inverse().rotation
+    np.testing.assert_allclose(measured.value.force, rotation @ push.force, atol=1e-12)
+    np.testing.assert_allclose(measured.value.torque, rotation @ push.torque, atol=1e-12)
+    assert measured.value.torque[1] == pytest.approx(-0.01)
     assert measured.stamp == 0.25
 
 

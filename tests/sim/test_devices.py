@@ -10,8 +10,8 @@ import pytest
 from executive.clock import Clock
 from executive.devices.interfaces import Arm, EnergyMode, EnergyUnit, OperatingState
 from executive.geometry import Pose
-from sim.backend import SimBackend
-from tests.sim.conftest import advance
+from sim.backend import SimBackend, create
+from tests.sim.conftest import advance, grasp_at, grasp_target, pull
 
 
 def test_backend_shape(scene: SimBackend) -> None:
@@ -164,3 +164,58 @@ def test_tool_pose_composes_with_base(scene: SimBackend) -> None:
     world = psm.base_in_world @ psm.true_pose
     assert isinstance(world, Pose)
     assert world.distance_to(psm.true_pose_world) < 1e-12
+
+
+def _grasped_and_pulled(backend: SimBackend, distance: float = 0.010) -> np.ndarray:
+    """Grasp mid-sac and pull ``distance`` across, away from the boundary (world -y)."""
+    grasp_at(backend, grasp_target(backend))
+    assert backend.ground_truth.grasped_vertices
+    direction = np.array([0.0, -1.0, 0.0])
+    pull(backend, direction, distance)
+    return direction
+
+
+def _world_load(backend: SimBackend) -> np.ndarray:
+    """The FBF's measured_cf force, turned from its base frame into the world's."""
+    arm = backend.arms["psm2"]
+    return np.asarray(backend.world.fbf.base_in_world.rotation @ arm.measured_cf().value.force)
+
+
+def test_measured_cf_is_the_grasped_tissues_pull_on_the_jaws(fresh: SimBackend) -> None:
+    # nothing held: the reading is the sensor's noise alone
+    noise = fresh.world.config.arms["psm2"].force_noise
+    assert np.abs(_world_load(fresh)).max() < 5 * noise
+    direction = _grasped_and_pulled(fresh)
+    load = _world_load(fresh)
+    # the attached sac pulls the jaws back, against the pull, as the grasp equalities carry it
+    assert -load @ direction > 0.1
+    assert load == pytest.approx(fresh.world.grasp_load(), abs=5 * noise)
+    assert np.linalg.norm(fresh.world.grasp_load()) == pytest.approx(
+        fresh.world.grasp_tension, rel=0.05)
+    assert (fresh.arms["psm2"].measured_cf().value.torque == 0.0).all()  # not modelled
+
+
+def test_a_freed_sac_pulls_back_with_its_drag_alone(fresh: SimBackend) -> None:
+    direction = _grasped_and_pulled(fresh)
+    held = -_world_load(fresh) @ direction
+    for k in range(len(fresh.world.attached)):
+        fresh.world.cut_attachment(k)
+    advance(fresh, 0.5)
+    free = -_world_load(fresh) @ direction
+    assert held > 0.1
+    assert free < 0.05
+
+
+def test_reading_forces_never_changes_the_course() -> None:
+    """measured_cf draws its noise from a generator of its own."""
+    def final_vertices(read: bool) -> np.ndarray:
+        with create(seed=4) as backend:
+            grasp_at(backend, grasp_target(backend))
+            for _ in range(20):
+                if read:
+                    backend.arms["psm2"].measured_cf()
+                    backend.arms["psm1"].measured_cf()
+                advance(backend, 0.02)
+            return backend.world.vertex_positions()
+
+    assert np.array_equal(final_vertices(True), final_vertices(False))

@@ -17,11 +17,15 @@ from typing import Any
 import numpy as np
 
 from executive import registry
+from executive.devices.interfaces import Wrench
+from executive.geometry import Pose
 from executive.supervisor import RunState
 from executive.testing import Rig, make_scene
 from executive.tree.loader import load_tree
 from perception.scene import Scene
 from tests.skills.kit import LATENCY, LiveScenes, camera_tip
+from tests.skills.test_dissection_skills import PROJECTION, SHAPE
+from tests.skills.test_expose_map import band
 
 TREES = Path(__file__).resolve().parents[2] / "trees"
 PER_SAGITTA = float(make_scene(0.0, shape="curved", sagitta=0.001).boundary_deviation or 0) / 1e-3
@@ -273,6 +277,63 @@ def test_passes_with_nothing_to_cut_stop_backing_the_hook_off_30_mm_from_the_bou
     # 3 mm each, from a few mm off the boundary to 30 mm off (13 here), and none after;
     # without the gate, one per pass (39 of 40)
     assert 1 <= len(back_offs) <= 15, f"{len(back_offs)} back-offs in {len(passes)} passes"
+
+
+def sac_over_the_map(holder: dict[str, Rig]) -> Callable[[Scene, float], Scene]:
+    """From the first energy on, every attachment is cut and the freed sac lies over where the
+    boundary was attached: its edge 5 mm off the map (nothing that may be attached shows), its
+    body over the map's uncut points (never seen bare). Builtin twin seeds 133, 136, 143, 145."""
+
+    def view(scene: Scene, t: float) -> Scene:
+        rig = holder.get("rig")
+        if rig is None or not rig.energy_unit.on_intervals():
+            return scene
+        whole = make_scene(t, shape="curved", latency=LATENCY).boundary_points
+        return dataclasses.replace(
+            scene, boundary_points=whole + np.array([0.0, -0.005, 0.0]), projection=PROJECTION,
+            masks={"gallbladder": band(whole, -0.008, 0.008)},
+            instrument_mask=np.zeros(SHAPE, dtype=bool))
+
+    return view
+
+
+def test_a_sac_felt_free_over_the_map_ends_the_run_separated() -> None:
+    holder: dict[str, Rig] = {}
+    rig = rig_seeing("cholecystectomy_dissection.yaml", sac_over_the_map(holder))
+    holder["rig"] = rig  # the fake forceps feels its drag alone: no load
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=6000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    feels = [e for e in rig.named("node.end") if e["node"].endswith("feel_for_attachment")]
+    assert feels
+    assert feels[-1]["detail"].startswith("free: nothing pulls back")
+    # what the run's end rests on: the felt verdict, with the map showing nothing attached
+    (until,) = rig.named("repeat.until")
+    assert until["values"]["traction"]["free"] is True
+    assert until["values"]["traction"]["by"] == "load"
+    assert until["values"]["attached_points"] < 3
+
+
+def test_a_sac_felt_held_is_tugged_once_and_never_called_separated() -> None:
+    holder: dict[str, Rig] = {}
+    rig = rig_seeing("cholecystectomy_dissection.yaml", sac_over_the_map(holder))
+    holder["rig"] = rig
+    anchor: dict[str, np.ndarray] = {}
+
+    def spring(pose: Pose) -> Wrench:
+        """A link that holds the sac where the forceps first feels it: 20 mN/mm."""
+        held_at = anchor.setdefault("at", pose.position.copy())
+        return Wrench(-20.0 * (pose.position - held_at), np.zeros(3))
+
+    rig.arms["psm2"].load = spring
+    rig.start()
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=8000)
+    assert rig.state is RunState.FAILED
+    feels = [e["detail"] for e in rig.named("node.end")
+             if e["node"].endswith("feel_for_attachment")]
+    assert len(feels) >= 10, feels  # pass after pass asks
+    assert [f for f in feels if f.startswith("held: it pulls back")] == feels[:1]
+    assert all(f.startswith("felt held at ") for f in feels[1:])  # the verdict stands
 
 
 def test_a_stump_of_three_attached_boundary_points_gets_a_round_of_its_own() -> None:

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from executive.clock import ManualClock as ClockManualClock
-from executive.devices.interfaces import Arm, EnergyMode, EnergyUnit, Jaw, OperatingState
+from executive.devices.interfaces import (
+    Arm,
+    EnergyMode,
+    EnergyUnit,
+    Jaw,
+    OperatingState,
+    Wrench,
+)
 from executive.geometry import Pose
 from executive.testing import (
     DEFAULT_ARM_POSE,
@@ -98,6 +105,28 @@ def test_freeze_stops_updating_stamps_and_pose(clock: ManualClock) -> None:
     assert arm.jaw.measured_jp().stamp == 0.5
     arm.unfreeze()
     assert arm.measured_cp().stamp == 0.8
+
+
+def test_measured_cf_is_the_load_at_the_true_pose_and_zero_without_one(
+        clock: ManualClock) -> None:
+    assert (FakeArm(clock).measured_cf().value.force == 0.0).all()
+    bias = Pose.from_translation([0.003, 0.0, 0.0])
+    # a spring to where the tool truly starts, 50 mN/mm
+    anchor = (bias.inverse() @ DEFAULT_ARM_POSE).position
+
+    def spring(pose: Pose) -> Wrench:
+        return Wrench(-50.0 * (pose.position - anchor), np.zeros(3))
+
+    arm = FakeArm(clock, bias=bias, load=spring)
+    assert np.abs(arm.measured_cf().value.force).max() < 1e-12
+    arm.servo_cp(DEFAULT_ARM_POSE.with_position(DEFAULT_ARM_POSE.position + [0.0, 0.002, 0.0]))
+    clock.advance(0.1)
+    reading = arm.measured_cf()
+    np.testing.assert_allclose(reading.value.force, [0.0, -0.1, 0.0], atol=1e-12)
+    assert reading.stamp == 0.1
+    arm.freeze()
+    clock.advance(0.2)
+    assert arm.measured_cf().stamp == 0.1  # a stalled stream stalls the wrench too
 
 
 def test_hold_keeps_the_current_pose(clock: ManualClock) -> None:

@@ -1,0 +1,260 @@
+"""``feel_traction``: tug the grasped gallbladder and feel, through the forceps' load, whether
+anything still holds it.
+
+Separation is the end of the task, and the view cannot always show it: once the last
+attachment is cut the sac can lie over where it was attached, and a strand with slack holds it
+there unseen (builtin twin seeds 133, 136, 143, 145 in the eleventh evaluation: every
+attachment cut, never called separated; ``expose_map``'s tug could not tell a freed sac from a
+held one by sight, docs/skills.md). A surgeon feels it: pulled, a sac that is still attached
+pulls back harder the farther it goes; a free one slides and pulls back with its drag alone.
+This skill makes that test with the arm's CRTK ``measured_cf`` (the wrench on the tool tip):
+
+1. ``samples`` load readings (distinct measurements) where the forceps stands, then after each
+   ``step`` of the tug along ``along`` (the pull direction, ``-z``), ``settle`` after arriving
+   (the tissue follows with a lag), up to ``steps`` steps; the load is the force component
+   that resists the tug;
+2. **held** (FAILURE) as soon as the load has risen ``held_rise`` above where it started, or
+   once the stiffness (the least-squares slope of load over tug) of the stations after the
+   first step reaches ``held_stiffness``, or at once where the load exceeds ``max_load`` (the
+   tug stops there: a link under the forceps would tear the grasp at 1.2 N in the twin);
+   **free** (SUCCESS) when the whole tug rose less than both. The first step is left out of
+   the stiffness because it goes into the drag: the sac's friction on the liver builds up over
+   it, attached or not;
+3. it goes back to where it started, so the tension is left as found, and ends.
+
+Twin (``/work/diag``-style probe, 8 seeds: grasp at the grasp point, pull 10 mm, cut all but
+the given attachments, then a 10 mm tug in 2 mm steps, 10 readings per station): a free sac
+rose 0.01-0.02 N in all, stiffness within ±0.5 mN/mm; the firm neck alone, 40 mm and more
+from the forceps, rose 0.03-0.06 N, 2-6 mN/mm; one link beside the forceps, taut, 0.1 N/mm and
+more. The defaults (0.04 N, 1.5 mN/mm) lie between; docs/skills.md has the table. On a dVRK
+without a force sensor ``measured_cf`` is estimated from joint efforts, an order of magnitude
+coarser than these differences: there the test needs a sensor at the tool (the twin's noise,
+``force_noise``, is 5 mN per component).
+
+A verdict stands until something more is cut: with the dissection map's cut trace unchanged
+since the last one the skill ends at once with it, moving nothing ("felt held at …", FAILURE;
+"felt free at …", SUCCESS), so a tree that asks again pass after pass does not tug the same sac
+again and again (a free verdict the view does not confirm yet is asked again each pass).
+
+The verdict is written to the blackboard key :data:`~skills.traction_check.TRACTION_KEY`
+(``free``, ``by: load``, ``rise_n``, ``stiffness_n_per_m``, ``tug_mm``, ``loads_n``, ``cut``,
+``t``), where ``separated(traction_key: traction)`` reads it. FAILURE also when the grasp is
+lost (the jaw closes with no effort), on stale kinematics, or on a goal outside the workspace
+(``TargetRefused`` at the start: nothing moved; during the tug: a verdict from the stations
+reached, then back). Energy is never involved.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+from py_trees.common import Status
+from pydantic import BaseModel, ConfigDict, Field
+
+from executive.errors import TargetRefused
+from executive.geometry import Pose
+from executive.skill import ArmHandle, Skill
+from executive.tree.units import Angle, Duration, Length, Speed
+from skills.dissection_map import dissection_of
+from skills.frames import ToolAxis, tool_axis
+from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
+from skills.traction_check import TRACTION_KEY
+
+__all__ = ["FeelTraction", "FeelTractionParams", "load_verdict"]
+
+
+class FeelTractionParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    arm: str
+    along: ToolAxis = Field(default="-z", description="tug direction, a tool axis")
+    step: Length = Field(default=0.002, gt=0, le=0.005, description="tugged between stations")
+    steps: int = Field(default=5, ge=3, le=8, description="stations after the start")
+    speed: Speed = Field(default=0.002, gt=0, le=0.01)
+    settle: Duration = Field(default=0.3, ge=0, le=5.0,
+                             description="wait after arriving before readings count")
+    samples: int = Field(default=10, ge=1, le=100,
+                         description="distinct load readings averaged at each station")
+    held_rise: float = Field(
+        default=0.02, gt=0, le=1.0,
+        description="N: the resisting load rose this much from the first step on: held")
+    held_stiffness: float = Field(
+        default=2.0, gt=0, le=1000.0,
+        description="N/m (= mN/mm): the load's slope over the stations after the first: held")
+    max_load: float = Field(
+        default=0.4, gt=0, le=5.0,
+        description="N: stop the tug at once, held (well under the grasp's tear force)")
+    tolerance: Length = Field(default=0.0003, gt=0, description="a station counts as reached")
+    closed_below: Angle = Field(default=math.radians(5.0),
+                                description="jaw at or below this with no effort: grasp lost")
+    min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
+
+
+def load_verdict(distances: list[float], loads: list[float], params: FeelTractionParams
+                 ) -> tuple[bool | None, float, float | None]:
+    """(held, rise, stiffness) from the resisting load at each station so far (metres, N).
+
+    The first step goes into the drag (the sac's friction on the liver reverses and builds up
+    over it, attached or not: a free sac's load rose up to 0.04 N over it in the twin), so rise
+    and stiffness are measured from the station after it. ``held``: True when the load shows a
+    hold, None while the stations cannot tell yet (the tug goes on), False when the whole tug
+    was felt and shows none. ``stiffness`` (N/m) is the least-squares slope over the stations
+    from the first step on, None with fewer than three of them.
+    """
+    if loads[-1] >= params.max_load:
+        return True, loads[-1] - loads[0], None  # from the start: the tug stops here
+    if len(loads) < 2:
+        return None, 0.0, None
+    rise = loads[-1] - loads[1]
+    stiffness = None
+    if len(loads) >= 4:
+        stiffness = float(np.polyfit(distances[1:], loads[1:], 1)[0])
+    if rise >= params.held_rise:
+        return True, rise, stiffness
+    complete = len(loads) == params.steps + 1
+    if not complete:
+        return None, rise, stiffness
+    return (stiffness is not None and stiffness >= params.held_stiffness), rise, stiffness
+
+
+class FeelTraction(Skill[FeelTractionParams]):
+    """Tug in steps, feeling the load; SUCCESS when nothing pulls back (free), then return."""
+
+    Params = FeelTractionParams
+    motion = True
+    writes: ClassVar[tuple[str, ...]] = (TRACTION_KEY,)
+    example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm2"}
+
+    def on_start(self) -> None:
+        p = self.params
+        self._outcome: tuple[bool, str] | None = None
+        self._phase = "settle"
+        self._distances: list[float] = []
+        self._loads: list[float] = []
+        self._readings: list[float] = []
+        self._last_stamp: float | None = None
+        self._verdict: tuple[bool, str] | None = None
+        standing = self._standing_verdict()
+        if standing is not None:
+            self._outcome = standing
+            return
+        arm = self.arm(p.arm)
+        self._start = arm.measured_cp()
+        self._direction = tool_axis(self._start.rotation, p.along)
+        # The first station must be reachable, or nothing moves; later ones the workspace
+        # refuses end the tug with the stations reached.
+        arm.driver.check_target(self._station(1))
+        self._goal = self._start
+        self._settled_at = self.now() + p.settle
+
+    def _standing_verdict(self) -> tuple[bool, str] | None:
+        """The last felt verdict where nothing has been cut since (the same sac on the same
+        map feels the same: not tugged again), as (free, why); else None."""
+        if TRACTION_KEY not in self.runtime.blackboard.keys:
+            return None  # declared when a writer is built; none in this tree yet
+        last = self.blackboard.read(TRACTION_KEY)
+        if (not isinstance(last, dict) or last.get("by") != "load"
+                or last.get("free") is None or last.get("cut") != self._cut_count()):
+            return None
+        free = last.get("free") is True
+        return free, (f"felt {'free' if free else 'held'} at {float(last.get('t', 0.0)):.1f} s "
+                      f"(the load rose {float(last.get('rise_n', 0.0)):.3f} N) and nothing has "
+                      "been cut since: not tugged again")
+
+    def _cut_count(self) -> int:
+        dissection = dissection_of(self.runtime)
+        return 0 if dissection is None else int(dissection.cut.shape[0])
+
+    def _station(self, k: int) -> Pose:
+        return Pose(self._start.position + self._direction * (k * self.params.step),
+                    self._start.rotation)
+
+    def on_tick(self) -> Status:
+        if self._outcome is not None:
+            ok, said = self._outcome
+            return self.succeed(said) if ok else self.fail(said)
+        p = self.params
+        arm = self.arm(p.arm)
+        now = self.now()
+        reading = read_jaw(arm)
+        stale = jaw_age_problem(reading, now, arm.limits.max_kinematic_age)
+        if stale is not None:
+            return self.fail(f"cannot feel traction: {stale}")
+        if grasp_lost(reading, p.closed_below, p.min_effort):
+            return self.fail(f"grasp lost during the traction test: {reading.describe()}")
+        if self._phase in ("move", "return"):
+            if self._goal.distance_to(arm.measured_cp()) > p.tolerance:
+                arm.servo_cp(self._goal, max_speed=p.speed)
+                return Status.RUNNING
+            if self._phase == "return":
+                assert self._verdict is not None
+                free, said = self._verdict
+                return self.succeed(said) if free else self.fail(said)
+            self._phase = "settle"
+            self._settled_at = now + p.settle
+        if now < self._settled_at:
+            return Status.RUNNING
+        load = arm.measured_cf_camera()
+        if self._last_stamp is not None and load.stamp <= self._last_stamp:
+            return Status.RUNNING  # the same measurement again: it averages nothing
+        age = now - load.stamp
+        if age > arm.limits.max_kinematic_age:
+            return self.fail(f"cannot feel traction: the load was measured {age * 1e3:.0f} ms "
+                             f"ago (limit {arm.limits.max_kinematic_age * 1e3:.0f} ms)")
+        self._last_stamp = load.stamp
+        # the force the tissue puts on the jaws against the tug: positive when it pulls back
+        self._readings.append(-float(np.asarray(load.value.force) @ self._direction))
+        if len(self._readings) < p.samples:
+            return Status.RUNNING
+        self._distances.append(len(self._loads) * p.step)
+        self._loads.append(float(np.mean(self._readings)))
+        self._readings = []
+        held, rise, stiffness = load_verdict(self._distances, self._loads, p)
+        if held is not None:
+            return self._conclude(arm, held, rise, stiffness, "")
+        try:
+            arm.driver.check_target(self._station(len(self._loads)))
+        except TargetRefused as refused:
+            if len(self._loads) < 4:
+                return self._conclude(arm, None, rise, stiffness,
+                                      f"the tug stopped at {self._distances[-1] * 1e3:.0f} mm "
+                                      f"({refused})")
+            return self._conclude(arm, False, rise, stiffness,
+                                  f"; the workspace ended the tug at "
+                                  f"{self._distances[-1] * 1e3:.0f} mm")
+        self._phase = "move"
+        self._goal = self._station(len(self._loads))
+        arm.servo_cp(self._goal, max_speed=p.speed)
+        return Status.RUNNING
+
+    def _conclude(self, arm: ArmHandle, held: bool | None, rise: float,
+                  stiffness: float | None, note: str) -> Status:
+        """Record the verdict, then go back to the start; the skill ends there."""
+        p = self.params
+        tug = self._distances[-1]
+        free = held is False
+        self.blackboard.write(TRACTION_KEY, {
+            "free": free if held is not None else None, "by": "load",
+            "rise_n": round(rise, 4),
+            "stiffness_n_per_m": None if stiffness is None else round(stiffness, 3),
+            "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
+            "cut": self._cut_count(), "t": self.now()})
+        felt = (f"the load rose {rise:.3f} N over a {tug * 1e3:.0f} mm tug"
+                + ("" if stiffness is None  # N/m = mN/mm; + 0.0 writes a flat -0.0 as 0.0
+                    else f", {round(stiffness, 1) + 0.0:.1f} mN/mm after the first step"))
+        if held is None:
+            said = f"traction not felt: {note}; {felt}"
+        elif held:
+            said = (f"held: it pulls back ({felt}; held from {p.held_rise:.3f} N or "
+                    f"{p.held_stiffness:.1f} mN/mm, or at {p.max_load:.2f} N)")
+        else:
+            said = (f"free: nothing pulls back ({felt}, under {p.held_rise:.3f} N and "
+                    f"{p.held_stiffness:.1f} mN/mm){note}")
+        self._verdict = (free, said)
+        self._phase = "return"
+        self._goal = self._start
+        arm.servo_cp(self._start, max_speed=p.speed)
+        return Status.RUNNING

@@ -1,0 +1,274 @@
+"""``feel_traction``: tug the held sac in steps and read the forceps' load; a sac that pulls back
+harder the farther it goes is held, one that pulls back with its drag alone is free."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from executive.devices.interfaces import Wrench
+from executive.geometry import Pose
+from executive.supervisor import RunState
+from executive.testing import Rig
+from executive.testing.harness import RIG_REGISTRATIONS
+from perception.scene import Scene
+from skills.conditions import Separated, SeparatedParams
+from skills.dissection_map import DissectionMap
+from skills.feel_traction import FeelTractionParams, load_verdict
+from skills.traction_check import TRACTION_KEY
+from tests.skills.kit import (
+    LiveScenes,
+    camera_tip,
+    end_of,
+    one_skill_tree,
+    preempted_tree,
+    rig_with,
+    run,
+    safe_stops,
+)
+from tests.skills.test_dissection_skills import BOUNDARY, with_map
+from tests.skills.test_expose_map import HALF_CUT, Sac
+
+FEEL = {"arm": "psm2", "speed": "5 mm/s"}
+STEP = 0.002
+
+
+def drag(d: float) -> float:
+    """The sac's drag on the liver, N, after ``d`` metres of tug: the rest load (-15 mN: the
+    pulled sac springs back toward the forceps) reverses and builds up over the first step,
+    then stays (as the twin's free sacs did, docs/skills.md)."""
+    return -0.015 + 0.045 * min(max(d, 0.0) / STEP, 1.0)
+
+
+def tissue(rig: Rig, resist: Callable[[float], float]) -> None:
+    """Give the forceps a load: ``resist(d)`` newtons against the tug after ``d`` metres of it
+    along the tool's -z axis from where it stands now (base frame, as the arm reports it)."""
+    arm = rig.arms["psm2"]
+    start = arm.true_cp()
+    axis = start.rotation @ np.array([0.0, 0.0, -1.0])
+
+    def load(pose: Pose) -> Wrench:
+        d = float((pose.position - start.position) @ axis)
+        return Wrench(-resist(d) * axis, np.zeros(3))
+
+    arm.load = load
+
+
+def feeling(resist: Callable[[float], float], params: dict[str, object] | None = None,
+            tree: str | None = None, scenes: LiveScenes | None = None) -> Rig:
+    rig = rig_with(tree or one_skill_tree("feel_traction", params or FEEL), scenes)
+    rig.arms["psm2"].jaw.holding_tissue = True
+    tissue(rig, resist)
+    return rig
+
+
+def verdict(rig: Rig) -> dict[str, object]:
+    value = rig.runtime.blackboard.read(TRACTION_KEY)
+    assert isinstance(value, dict)
+    return value
+
+
+def deepest_tug(rig: Rig, start: np.ndarray) -> float:
+    to_camera = RIG_REGISTRATIONS["psm2"].inverse()
+    return max(float(np.linalg.norm(to_camera.apply(goal.position) - start))
+               for goal in rig.arms["psm2"].servo_goals)
+
+
+def test_a_sac_that_pulls_back_with_its_drag_alone_is_free_and_the_forceps_returns() -> None:
+    rig = feeling(drag)
+    start = camera_tip(rig, "psm2")
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("free: nothing pulls back (the load rose 0.000 N over a 10 mm tug, "
+                             "0.0 mN/mm after the first step")
+    # the whole tug, in 2 mm steps, then back: the tension is left as it was found
+    assert abs(deepest_tug(rig, start) - 0.010) < 1e-6
+    assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
+    felt = verdict(rig)
+    assert felt["free"] is True
+    assert felt["by"] == "load"
+    loads = felt["loads_n"]
+    assert isinstance(loads, list)
+    assert len(loads) == 6
+    assert loads[0] == pytest.approx(-0.015, abs=1e-4)  # the first step's drag reversal
+    assert loads[1:] == pytest.approx([0.03] * 5, abs=1e-4)
+
+
+def test_a_sac_held_by_a_taut_link_is_held_and_the_tug_stops_there() -> None:
+    """A link beside the forceps, taut: 0.1 N/mm and more in the twin."""
+    rig = feeling(lambda d: drag(d) + 20.0 * max(d - STEP, 0.0))  # 20 mN/mm past the drag
+    start = camera_tip(rig, "psm2")
+    run(rig)
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("held: it pulls back (the load rose 0.040 N over a 4 mm tug")
+    assert verdict(rig)["free"] is False
+    # no further than the load needed to tell, and back
+    assert abs(deepest_tug(rig, start) - 0.004) < 1e-6
+    assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
+
+
+def test_a_soft_hold_is_told_by_its_stiffness_over_the_whole_tug() -> None:
+    """The firm neck 40 mm and more away pulls back through the whole elastic sac: 2-7 mN/mm in
+    the twin, whose rise over the tug can stay under the rise threshold."""
+    rig = run(feeling(lambda d: drag(d) + 2.2 * max(d - STEP, 0.0)))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("held: it pulls back (the load rose 0.018 N over a 10 mm tug, "
+                             "2.2 mN/mm after the first step")
+    felt = verdict(rig)
+    assert felt["stiffness_n_per_m"] == pytest.approx(2.2, abs=1e-3)
+
+
+def test_a_load_past_max_load_stops_at_once() -> None:
+    rig = feeling(lambda d: 0.5)
+    start = camera_tip(rig, "psm2")
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("held: it pulls back")
+    assert verdict(rig)["loads_n"] == [0.5]
+    # nothing tugged: the start was the only station
+    assert all(float(np.linalg.norm(RIG_REGISTRATIONS["psm2"].inverse().apply(g.position)
+                                    - start)) < 3e-4 for g in rig.arms["psm2"].servo_goals)
+
+
+def test_the_thresholds_are_parameters() -> None:
+    lenient = run(feeling(lambda d: drag(d) + 2.2 * max(d - STEP, 0.0),
+                          {**FEEL, "held_stiffness": 3.0}))
+    assert lenient.state is RunState.SUCCEEDED, lenient.supervisor.reason
+
+
+def test_load_verdict_waits_for_the_whole_tug_before_calling_it_free() -> None:
+    p = FeelTractionParams(arm="psm2")
+    distances = [k * STEP for k in range(6)]
+    flat = [0.03] * 6
+    assert load_verdict(distances[:3], flat[:3], p)[0] is None
+    assert load_verdict(distances, flat, p) == (False, 0.0, pytest.approx(0.0, abs=1e-9))
+    # the first step's rise is drag, not a hold
+    assert load_verdict(distances[:2], [-0.02, 0.03], p)[0] is None
+
+
+def felt_before(rig: Rig, dissection: DissectionMap, *, free: bool = False) -> Rig:
+    """The rig with a felt verdict on its blackboard (held, or ``free``), felt when the map's
+    trace was HALF_CUT's, and the map ``dissection`` now."""
+    board = rig.runtime.blackboard
+    board.declare(TRACTION_KEY)
+    board.write(TRACTION_KEY, {"free": free, "by": "load", "rise_n": 0.05,
+                               "cut": int(HALF_CUT.cut.shape[0]), "t": 0.0}, "test")
+    return with_map(rig, dissection)
+
+
+def test_a_verdict_stands_until_something_more_is_cut() -> None:
+    """Pass after pass the tree asks again; the same sac on the same map feels the same."""
+    rig = run(felt_before(feeling(drag), HALF_CUT))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"] == ("felt held at 0.0 s (the load rose 0.050 N) and nothing "
+                                     "has been cut since: not tugged again")
+    assert not rig.arms["psm2"].servo_goals  # nothing moved
+    free = run(felt_before(feeling(lambda d: 0.5), HALF_CUT, free=True))
+    assert free.state is RunState.SUCCEEDED, free.supervisor.reason
+    assert end_of(free)["detail"].startswith("felt free at 0.0 s")
+    assert not free.arms["psm2"].servo_goals
+    more_cut = DissectionMap(BOUNDARY, cut=BOUNDARY[:20])
+    assert more_cut.cut.shape[0] > HALF_CUT.cut.shape[0]
+    again = run(felt_before(feeling(drag), more_cut))
+    assert again.state is RunState.SUCCEEDED, again.supervisor.reason  # felt anew: free
+    assert verdict(again)["cut"] == more_cut.cut.shape[0]
+
+
+def test_a_grasp_lost_during_the_tug_fails_at_once() -> None:
+    rig = feeling(drag).start()
+    rig.tick(25)
+    rig.arms["psm2"].jaw.holding_tissue = False
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=20)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("grasp lost during the traction test")
+    assert rig.arms["psm2"].commands[-1].kind == "hold"
+
+
+def test_preempted_mid_tug_runs_its_safe_stop() -> None:
+    rig = feeling(drag, tree=preempted_tree("feel_traction", FEEL, after="2 s"))
+    run(rig)
+    assert end_of(rig)["reason"] == "preempted"
+    assert safe_stops(rig)[0]["arms"] == ["psm2"]
+    assert rig.arms["psm2"].commands[-1].kind == "hold"
+
+
+def felt_then_separated(sac: Callable[[float, Rig | None], Scene]) -> Rig:
+    """The sac over the map's uncut stretch, felt, then ``separated`` by the map and the load."""
+    root = {"sequence": {"name": "s", "children": [
+        {"force_success": {"child": {"timeout": {"duration": "30 s", "child": {
+            "skill": "feel_traction", "name": "under_test", "params": FEEL}}}}},
+        {"condition": "separated", "name": "gone",
+         "params": {"min_points": 3, "frames": 1, "dissected": {},
+                    "traction_key": TRACTION_KEY}},
+    ]}}
+    tree = json.dumps({"name": "t", "version": 1, "root": root})
+    return with_map(feeling(drag, tree=tree, scenes=LiveScenes(sac)), HALF_CUT)
+
+
+def test_separated_takes_a_free_feel_for_the_liver_the_sac_hides() -> None:
+    """Builtin twin seeds 133, 136, 143, 145: every attachment cut, the sac over the map's
+    uncut stretch, never called separated by sight."""
+    rig = felt_then_separated(Sac(follows=0.0))
+    by_sight = Separated(SeparatedParams(min_points=3, frames=1, dissected={}))  # type: ignore[arg-type]
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    seen = by_sight.check(rig.runtime)
+    assert not seen.ok
+    assert "under gallbladder when last seen" in seen.reason
+
+
+def test_separated_does_not_take_a_free_feel_where_attached_boundary_shows() -> None:
+    """The load says nothing pulls back; the view shows boundary where it was attached: the
+    two disagree and the rounds go on (a slack strand the tug did not take up)."""
+    sac = Sac(follows=0.0)
+
+    def attached_in_view(t: float, rig: Rig | None) -> Scene:
+        scene = sac(t, rig)  # and the map's uncut stretch shows as boundary, where it was
+        return dataclasses.replace(
+            scene, boundary_points=np.vstack([scene.boundary_points, BOUNDARY[16:]]))
+
+    rig = felt_then_separated(attached_in_view)
+    run(rig)
+    assert verdict(rig)["free"] is True
+    assert rig.state is RunState.FAILED
+    felt_and_seen = Separated(SeparatedParams(  # type: ignore[arg-type]
+        min_points=3, frames=1, dissected={}, traction_key=TRACTION_KEY))
+    rig.clock.advance(0.1)
+    rig.runtime.refresh_scene()
+    result = felt_and_seen.check(rig.runtime)
+    assert not result.ok
+    assert result.reason.startswith("15 boundary points may still be attached")
+
+
+def test_a_held_feel_vetoes_separation_by_sight_until_more_is_cut() -> None:
+    """Builtin twin seed 107 (eleventh evaluation, a tug kept): the sac drawn off the map, the
+    liver seen bare where it lay, called separated with the firm neck holding at 0.47 N."""
+    bare = DissectionMap(BOUNDARY, cut=BOUNDARY)  # every map point cut over: bare by sight
+    by_sight_and_feel = Separated(SeparatedParams(  # type: ignore[arg-type]
+        min_points=3, frames=1, dissected={}, traction_key=TRACTION_KEY))
+    rig = felt_before(feeling(drag, scenes=LiveScenes(Sac(follows=0.0))), HALF_CUT)
+    board = rig.runtime.blackboard
+    board.write(TRACTION_KEY, {"free": False, "by": "load", "rise_n": 0.05, "tug_mm": 4.0,
+                               "cut": int(bare.cut.shape[0]), "t": 0.0}, "test")
+    with_map(rig, bare)
+    rig.runtime.refresh_scene()
+    result = by_sight_and_feel.check(rig.runtime)
+    assert not result.ok
+    assert result.reason == ("felt held at 0.0 s (the load rose 0.050 N over 4.0 mm) and "
+                             "nothing cut since")
+    by_sight = Separated(SeparatedParams(  # type: ignore[arg-type]
+        min_points=3, frames=1, dissected={}))
+    assert by_sight.check(rig.runtime).ok  # what sight alone would have called it
+    # more cut: the veto lifts
+    with_map(rig, DissectionMap(np.vstack([BOUNDARY, BOUNDARY + [0.0, 0.02, 0.0]]),
+                                cut=np.vstack([BOUNDARY, BOUNDARY + [0.0, 0.02, 0.0]])))
+    rig.clock.advance(0.1)
+    rig.runtime.refresh_scene()
+    assert by_sight_and_feel.check(rig.runtime).ok

@@ -1,0 +1,76 @@
+"""``feel_traction`` in the twin: the forceps' load (CRTK ``measured_cf``, the grasp
+equalities' force on the jaws) tells a freed sac from one an attachment still holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.executive_backend import SimRunBackend
+from tests.safety.test_guards_twin import run_twin
+from tests.sim.conftest import grasp_at, grasp_target, pull
+
+#: The set-up's forceps points straight down (tests/sim/conftest.py's DOWN): its tool -x axis
+#: is world -y, across the sac and away from the boundary, where the set-up pulled.
+FEEL = {"arm": "psm2", "along": "-x", "speed": "5 mm/s"}
+
+
+def feel_tree() -> str:
+    leaf = {"skill": "feel_traction", "name": "under_test", "params": FEEL}
+    return json.dumps({"name": "t", "version": 1,
+                       "root": {"timeout": {"duration": "40 s", "child": leaf}}})
+
+
+def pulled_leaving(keep: set[int] | None) -> object:
+    """Grasp mid-sac, pull 10 mm across, then cut every attachment but ``keep`` (None: but
+    the firm neck)."""
+
+    def before(backend: SimRunBackend) -> None:
+        twin = backend.twin
+        grasp_at(twin, grasp_target(twin))
+        assert twin.ground_truth.grasped_vertices
+        pull(twin, np.array([0.0, -1.0, 0.0]), 0.010)
+        kept = set(np.flatnonzero(twin.world.anatomy.firm).tolist()) if keep is None else keep
+        for k in range(len(twin.world.attached)):
+            if k not in kept:
+                twin.world.cut_attachment(k)
+
+    return before
+
+
+def felt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, keep: set[int] | None,
+         seed: int = 3) -> dict[str, object]:
+    run = run_twin(tmp_path, monkeypatch, feel_tree(), max_duration=60.0, seed=seed,
+                   before=pulled_leaving(keep))  # type: ignore[arg-type]
+    (end,) = [e for e in run.named("node.end") if str(e["node"]).endswith("under_test")]
+    return {"outcome": run.outcome, **end}
+
+
+def test_a_freed_sac_is_felt_free(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    end = felt(tmp_path, monkeypatch, keep=set())
+    assert end["outcome"] == "succeeded", end
+    assert str(end["detail"]).startswith("free: nothing pulls back"), end
+
+
+def test_a_sac_held_by_one_link_is_felt_held(tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    end = felt(tmp_path, monkeypatch, keep={5})  # the interface's middle, on a slack link
+    assert end["outcome"] == "failed", end
+    assert str(end["detail"]).startswith("held: it pulls back"), end
+
+
+@pytest.mark.parametrize("seed", [
+    4,
+    pytest.param(6, marks=pytest.mark.xfail(
+        strict=True, reason="partial: the firm neck alone, 40 mm and more from the forceps, "
+        "pulls back through the whole slack sac; on seed 6 it rose 6 mN over the tug (0.9 "
+        "mN/mm), under the thresholds, and feels free (docs/skills.md, 'Known limits')")),
+])
+def test_the_firm_neck_alone_is_felt_held(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                          seed: int) -> None:
+    end = felt(tmp_path, monkeypatch, keep=None, seed=seed)
+    assert end["outcome"] == "failed", end
+    assert str(end["detail"]).startswith("held: it pulls back"), end
