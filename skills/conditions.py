@@ -218,13 +218,6 @@ class Separated(Condition[SeparatedParams]):
             return ConditionResult(True, values={
                     "traction": dict(tug), "attached_points": evidence.remaining,
                     "boundary_in_place": evidence.in_place})
-        # Felt held, and nothing cut since (skills.feel_traction): something still pulls the
-        # sac back, whatever the view shows (a strand with slack holds a sac drawn off the map).
-        current = dissection if dissection is not None else dissection_of(runtime)
-        cut_now = 0 if current is None else int(current.cut.shape[0])
-        felt_held = (felt and tug is not None and tug.get("free") is False
-                     and tug.get("cut") == cut_now)
-        gone = gone and not felt_held
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
             self._count = self._count + 1 if gone else 0
@@ -237,11 +230,6 @@ class Separated(Condition[SeparatedParams]):
                           boundary_in_place=evidence.in_place)
         if self._count >= self.params.frames:
             return ConditionResult(True, values=values)
-        if felt_held and tug is not None:
-            return ConditionResult(
-                False, f"felt held at {float(tug.get('t', 0.0)):.1f} s (the load rose "
-                f"{float(tug.get('rise_n', 0.0)):.3f} N over {tug.get('tug_mm')} mm) and nothing "
-                "cut since", values)
         if cut_off and not excused:
             return ConditionResult(
                 False, f"the gallbladder runs out of the image ({cut_off} px at its edge): "

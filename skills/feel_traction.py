@@ -160,7 +160,7 @@ class FeelTraction(Skill[FeelTractionParams]):
                 or last.get("free") is None or last.get("cut") != self._cut_count()):
             return None
         free = last.get("free") is True
-        return free, (f"felt {'free' if free else 'held'} at {float(last.get('t', 0.0)):.1f} s "
+        return free, (f"felt {'free' if free else 'not free'} at {float(last.get('t', 0.0)):.1f} s "
                       f"(the load rose {float(last.get('rise_n', 0.0)):.3f} N) and nothing has "
                       "been cut since: not tugged again")
 
@@ -185,6 +185,12 @@ class FeelTraction(Skill[FeelTractionParams]):
             return self.fail(f"cannot feel traction: {stale}")
         if grasp_lost(reading, p.closed_below, p.min_effort):
             return self.fail(f"grasp lost during the traction test: {reading.describe()}")
+        if reading.effort < p.min_effort:
+            # Open jaws are not a lost grasp, and they hold nothing either: their load is
+            # zero, which would read as a free sac (builtin twin seed 143: the feel ran with
+            # the jaws open after a failed re-grasp, refused only by the workspace).
+            return self.fail(f"nothing squeezed between the jaws to feel: {reading.describe()} "
+                             f"(at least {p.min_effort:.2f} N·m shows a hold)")
         if self._phase in ("move", "return"):
             if self._goal.distance_to(arm.measured_cp()) > p.tolerance:
                 arm.servo_cp(self._goal, max_speed=p.speed)
@@ -248,8 +254,9 @@ class FeelTraction(Skill[FeelTractionParams]):
         if held is None:
             said = f"traction not felt: {note}; {felt}"
         elif held:
-            said = (f"held: it pulls back ({felt}; held from {p.held_rise:.3f} N or "
-                    f"{p.held_stiffness:.1f} mN/mm, or at {p.max_load:.2f} N)")
+            said = (f"not free: it pulls back more the farther it goes, held or stretching "
+                    f"({felt}; from {p.held_rise:.3f} N or {p.held_stiffness:.1f} mN/mm, or at "
+                    f"{p.max_load:.2f} N)")
         else:
             said = (f"free: nothing pulls back ({felt}, under {p.held_rise:.3f} N and "
                     f"{p.held_stiffness:.1f} mN/mm){note}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -106,7 +107,8 @@ def test_a_sac_held_by_a_taut_link_is_held_and_the_tug_stops_there() -> None:
     run(rig)
     assert rig.state is RunState.FAILED
     detail = end_of(rig)["detail"]
-    assert detail.startswith("held: it pulls back (the load rose 0.040 N over a 4 mm tug")
+    assert detail.startswith("not free: it pulls back more the farther it goes, held or "
+                             "stretching (the load rose 0.040 N over a 4 mm tug")
     assert verdict(rig)["free"] is False
     # no further than the load needed to tell, and back
     assert abs(deepest_tug(rig, start) - 0.004) < 1e-6
@@ -119,7 +121,8 @@ def test_a_soft_hold_is_told_by_its_stiffness_over_the_whole_tug() -> None:
     rig = run(feeling(lambda d: drag(d) + 2.2 * max(d - STEP, 0.0)))
     assert rig.state is RunState.FAILED
     detail = end_of(rig)["detail"]
-    assert detail.startswith("held: it pulls back (the load rose 0.018 N over a 10 mm tug, "
+    assert detail.startswith("not free: it pulls back more the farther it goes, held or "
+                             "stretching (the load rose 0.018 N over a 10 mm tug, "
                              "2.2 mN/mm after the first step")
     felt = verdict(rig)
     assert felt["stiffness_n_per_m"] == pytest.approx(2.2, abs=1e-3)
@@ -130,7 +133,7 @@ def test_a_load_past_max_load_stops_at_once() -> None:
     start = camera_tip(rig, "psm2")
     run(rig)
     assert rig.state is RunState.FAILED
-    assert end_of(rig)["detail"].startswith("held: it pulls back")
+    assert end_of(rig)["detail"].startswith("not free: it pulls back more the farther it goes")
     assert verdict(rig)["loads_n"] == [0.5]
     # nothing tugged: the start was the only station
     assert all(float(np.linalg.norm(RIG_REGISTRATIONS["psm2"].inverse().apply(g.position)
@@ -167,7 +170,7 @@ def test_a_verdict_stands_until_something_more_is_cut() -> None:
     """Pass after pass the tree asks again; the same sac on the same map feels the same."""
     rig = run(felt_before(feeling(drag), HALF_CUT))
     assert rig.state is RunState.FAILED
-    assert end_of(rig)["detail"] == ("felt held at 0.0 s (the load rose 0.050 N) and nothing "
+    assert end_of(rig)["detail"] == ("felt not free at 0.0 s (the load rose 0.050 N) and nothing "
                                      "has been cut since: not tugged again")
     assert not rig.arms["psm2"].servo_goals  # nothing moved
     free = run(felt_before(feeling(lambda d: 0.5), HALF_CUT, free=True))
@@ -189,6 +192,22 @@ def test_a_grasp_lost_during_the_tug_fails_at_once() -> None:
     assert rig.state is RunState.FAILED
     assert end_of(rig)["detail"].startswith("grasp lost during the traction test")
     assert rig.arms["psm2"].commands[-1].kind == "hold"
+
+
+def test_open_jaws_feel_nothing_and_nothing_moves() -> None:
+    """Open jaws are not a lost grasp, and their load of zero would read as a free sac
+    (builtin twin seed 143: the feel ran after a failed re-grasp left the jaws open)."""
+    rig = rig_with(one_skill_tree("feel_traction", FEEL))
+    rig.arms["psm2"].jaw.servo_jp(math.radians(60.0))
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("nothing squeezed between the jaws to feel: jaw 60.0°")
+    assert not rig.arms["psm2"].servo_goals
+    assert TRACTION_KEY not in rig.runtime.blackboard.keys or verdict_or_none(rig) is None
+
+
+def verdict_or_none(rig: Rig) -> object:
+    return rig.runtime.blackboard.read(TRACTION_KEY)
 
 
 def test_preempted_mid_tug_runs_its_safe_stop() -> None:
@@ -247,28 +266,17 @@ def test_separated_does_not_take_a_free_feel_where_attached_boundary_shows() -> 
     assert result.reason.startswith("15 boundary points may still be attached")
 
 
-def test_a_held_feel_vetoes_separation_by_sight_until_more_is_cut() -> None:
-    """Builtin twin seed 107 (eleventh evaluation, a tug kept): the sac drawn off the map, the
-    liver seen bare where it lay, called separated with the firm neck holding at 0.47 N."""
+def test_a_feel_that_is_not_free_leaves_separation_to_sight() -> None:
+    """A load that rises with the tug is a hold, or a freed sac stretching before it slides:
+    builtin twin seeds 136, 149 and 153 (twelfth session) rose 4-13 mN/mm with every
+    attachment cut. So it proves nothing: the view still decides."""
     bare = DissectionMap(BOUNDARY, cut=BOUNDARY)  # every map point cut over: bare by sight
     by_sight_and_feel = Separated(SeparatedParams(  # type: ignore[arg-type]
         min_points=3, frames=1, dissected={}, traction_key=TRACTION_KEY))
     rig = felt_before(feeling(drag, scenes=LiveScenes(Sac(follows=0.0))), HALF_CUT)
-    board = rig.runtime.blackboard
-    board.write(TRACTION_KEY, {"free": False, "by": "load", "rise_n": 0.05, "tug_mm": 4.0,
-                               "cut": int(bare.cut.shape[0]), "t": 0.0}, "test")
+    rig.runtime.blackboard.write(TRACTION_KEY, {
+        "free": False, "by": "load", "rise_n": 0.05, "tug_mm": 4.0,
+        "cut": int(bare.cut.shape[0]), "t": 0.0}, "test")
     with_map(rig, bare)
-    rig.runtime.refresh_scene()
-    result = by_sight_and_feel.check(rig.runtime)
-    assert not result.ok
-    assert result.reason == ("felt held at 0.0 s (the load rose 0.050 N over 4.0 mm) and "
-                             "nothing cut since")
-    by_sight = Separated(SeparatedParams(  # type: ignore[arg-type]
-        min_points=3, frames=1, dissected={}))
-    assert by_sight.check(rig.runtime).ok  # what sight alone would have called it
-    # more cut: the veto lifts
-    with_map(rig, DissectionMap(np.vstack([BOUNDARY, BOUNDARY + [0.0, 0.02, 0.0]]),
-                                cut=np.vstack([BOUNDARY, BOUNDARY + [0.0, 0.02, 0.0]])))
-    rig.clock.advance(0.1)
     rig.runtime.refresh_scene()
     assert by_sight_and_feel.check(rig.runtime).ok

@@ -59,7 +59,7 @@ def test_a_sac_held_by_one_link_is_felt_held(tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     end = felt(tmp_path, monkeypatch, keep={5})  # the interface's middle, on a slack link
     assert end["outcome"] == "failed", end
-    assert str(end["detail"]).startswith("held: it pulls back"), end
+    assert str(end["detail"]).startswith("not free: it pulls back more the farther it goes"), end
 
 
 @pytest.mark.parametrize("seed", [
@@ -73,4 +73,4 @@ def test_the_firm_neck_alone_is_felt_held(tmp_path: Path, monkeypatch: pytest.Mo
                                           seed: int) -> None:
     end = felt(tmp_path, monkeypatch, keep=None, seed=seed)
     assert end["outcome"] == "failed", end
-    assert str(end["detail"]).startswith("held: it pulls back"), end
+    assert str(end["detail"]).startswith("not free: it pulls back more the farther it goes"), end

@@ -314,7 +314,7 @@ def test_a_sac_felt_free_over_the_map_ends_the_run_separated() -> None:
     assert until["values"]["attached_points"] < 3
 
 
-def test_a_sac_felt_held_is_tugged_once_and_never_called_separated() -> None:
+def test_a_sac_felt_held_is_tugged_once_and_not_called_separated_by_the_feel() -> None:
     holder: dict[str, Rig] = {}
     rig = rig_seeing("cholecystectomy_dissection.yaml", sac_over_the_map(holder))
     holder["rig"] = rig
@@ -332,8 +332,9 @@ def test_a_sac_felt_held_is_tugged_once_and_never_called_separated() -> None:
     feels = [e["detail"] for e in rig.named("node.end")
              if e["node"].endswith("feel_for_attachment")]
     assert len(feels) >= 10, feels  # pass after pass asks
-    assert [f for f in feels if f.startswith("held: it pulls back")] == feels[:1]
-    assert all(f.startswith("felt held at ") for f in feels[1:])  # the verdict stands
+    tugged = [f for f in feels if f.startswith("not free: it pulls back more the farther")]
+    assert tugged == feels[:1]
+    assert all(f.startswith("felt not free at ") for f in feels[1:])  # the verdict stands
 
 
 def test_a_stump_of_three_attached_boundary_points_gets_a_round_of_its_own() -> None:
