@@ -243,6 +243,21 @@ def test_separated_takes_a_free_feel_for_the_liver_the_sac_hides() -> None:
     assert "under gallbladder when last seen" in seen.reason
 
 
+def test_a_free_feel_is_separation_though_the_freed_edge_lies_where_it_was_cut() -> None:
+    """Builtin twin seed 152: felt free twice, the freed edge lying where it was attached and
+    cut over (106 points), 40 passes and never called separated."""
+    sac = Sac(follows=0.0)
+
+    def edge_in_place(t: float, rig: Rig | None) -> Scene:
+        scene = sac(t, rig)  # and the cut-over stretch's edge lies where it was attached
+        return dataclasses.replace(
+            scene, boundary_points=np.vstack([scene.boundary_points, BOUNDARY[:16]]))
+
+    rig = run(felt_then_separated(edge_in_place))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert end_of(rig)["detail"].startswith("free: nothing pulls back")
+
+
 def test_separated_does_not_take_a_free_feel_where_attached_boundary_shows() -> None:
     """The load says nothing pulls back; the view shows boundary where it was attached: the
     two disagree and the rounds go on (a slack strand the tug did not take up)."""
