@@ -1,47 +1,53 @@
 """``feel_traction``: tug the grasped gallbladder and feel, through the forceps' load, whether
-anything still holds it.
+it comes freely.
 
 Separation is the end of the task, and the view cannot always show it: once the last
-attachment is cut the sac can lie over where it was attached, and a strand with slack holds it
-there unseen (builtin twin seeds 133, 136, 143, 145 in the eleventh evaluation: every
+attachment is cut the sac can lie over where it was attached, and a strand with slack could
+hold it there unseen (builtin twin seeds 133, 136, 143, 145 in the eleventh evaluation: every
 attachment cut, never called separated; ``expose_map``'s tug could not tell a freed sac from a
-held one by sight, docs/skills.md). A surgeon feels it: pulled, a sac that is still attached
-pulls back harder the farther it goes; a free one slides and pulls back with its drag alone.
-This skill makes that test with the arm's CRTK ``measured_cf`` (the wrench on the tool tip):
+held one by sight, docs/skills.md). A surgeon feels it: pulled, a free sac comes along and
+pulls back with its drag alone. This skill makes that test with the arm's CRTK
+``measured_cf`` (the wrench on the tool tip):
 
 1. ``samples`` load readings (distinct measurements) where the forceps stands, then after each
    ``step`` of the tug along ``along`` (the pull direction, ``-z``), ``settle`` after arriving
    (the tissue follows with a lag), up to ``steps`` steps; the load is the force component
    that resists the tug;
-2. **held** (FAILURE) as soon as the load has risen ``held_rise`` above where it started, or
-   once the stiffness (the least-squares slope of load over tug) of the stations after the
-   first step reaches ``held_stiffness``, or at once where the load exceeds ``max_load`` (the
-   tug stops there: a link under the forceps would tear the grasp at 1.2 N in the twin);
-   **free** (SUCCESS) when the whole tug rose less than both. The first step is left out of
-   the stiffness because it goes into the drag: the sac's friction on the liver builds up over
-   it, attached or not;
+2. **not free** (FAILURE) as soon as the load has risen ``held_rise`` from the first step on,
+   or, over the whole tug, when its slope (least squares over the stations from the first step
+   on) reaches ``held_stiffness``, or at once where the load exceeds ``max_load`` (the tug
+   stops there: a taut link under the forceps tears the twin's grasp at 1.2 N); **free**
+   (SUCCESS) when the whole tug stayed under both. The first step is left out: over it the
+   sac's drag reverses and builds up, attached or not;
 3. it goes back to where it started, so the tension is left as found, and ends.
 
-Twin (``/work/diag``-style probe, 8 seeds: grasp at the grasp point, pull 10 mm, cut all but
-the given attachments, then a 10 mm tug in 2 mm steps, 10 readings per station): a free sac
-rose 0.01-0.02 N in all, stiffness within ±0.5 mN/mm; the firm neck alone, 40 mm and more
-from the forceps, rose 0.03-0.06 N, 2-6 mN/mm; one link beside the forceps, taut, 0.1 N/mm and
-more. The defaults (0.04 N, 1.5 mN/mm) lie between; docs/skills.md has the table. On a dVRK
-without a force sensor ``measured_cf`` is estimated from joint efforts, an order of magnitude
-coarser than these differences: there the test needs a sensor at the tool (the twin's noise,
-``force_noise``, is 5 mN per component).
+Only *free* is evidence. A load that rises with the tug is a hold, or a freed sac that
+stretches before it slides (its far part resting on the liver): in the twin's task runs of the
+twelfth session every feel came after the last cut, and three of eight rose 4-13 mN/mm (builtin
+136, 149, 153) while five stayed flat within ±2 mN/mm at 0.05-0.29 N. ``separated`` therefore
+takes a free verdict as separation (while nothing that may be attached shows) and a not-free
+one as nothing. Probes (grasp at the grasp point, pull 10-15 mm, cut all but the given
+attachments, tug 2 mm steps, 10 readings a station; docs/sim.md "Forces"): a freed sac flat at
+20-30 mN after the first step; one link beside the forceps, once taut, 0.1 N per mm and more;
+the firm neck alone, 40 mm and more away, 2-10 mN/mm, but 0.9 mN/mm on seed 6, which feels
+free — the test's limit, and why the view must agree.
+
+On a dVRK without a force sensor ``measured_cf`` is estimated from joint efforts, an order of
+magnitude coarser than these differences: there the test needs a sensor at the tool (the
+twin's noise, ``force_noise``, is 5 mN per component).
 
 A verdict stands until something more is cut: with the dissection map's cut trace unchanged
-since the last one the skill ends at once with it, moving nothing ("felt held at …", FAILURE;
-"felt free at …", SUCCESS), so a tree that asks again pass after pass does not tug the same sac
-again and again (a free verdict the view does not confirm yet is asked again each pass).
+since the last one the skill ends at once with it, moving nothing ("felt not free at …",
+FAILURE; "felt free at …", SUCCESS), so a tree that asks pass after pass does not tug the same
+sac again and again.
 
 The verdict is written to the blackboard key :data:`~skills.traction_check.TRACTION_KEY`
 (``free``, ``by: load``, ``rise_n``, ``stiffness_n_per_m``, ``tug_mm``, ``loads_n``, ``cut``,
-``t``), where ``separated(traction_key: traction)`` reads it. FAILURE also when the grasp is
-lost (the jaw closes with no effort), on stale kinematics, or on a goal outside the workspace
-(``TargetRefused`` at the start: nothing moved; during the tug: a verdict from the stations
-reached, then back). Energy is never involved.
+``t``), where ``separated(traction_key: traction)`` reads it. FAILURE also when the jaws do not
+squeeze (open jaws feel nothing, and their zero load would read as free), when the grasp is
+lost, on stale kinematics or load, or on a goal outside the workspace (``TargetRefused`` at the
+start: nothing moved; later: a verdict from the stations reached, then back). Energy is never
+involved.
 """
 
 from __future__ import annotations
@@ -71,6 +77,7 @@ class FeelTractionParams(BaseModel):
 
     arm: str
     along: ToolAxis = Field(default="-z", description="tug direction, a tool axis")
+    # DESIGN §8.6's pull caps: at most 5 mm a step and 40 mm in all (docs/safety.md)
     step: Length = Field(default=0.002, gt=0, le=0.005, description="tugged between stations")
     steps: int = Field(default=5, ge=3, le=8, description="stations after the start")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
@@ -85,8 +92,8 @@ class FeelTractionParams(BaseModel):
         default=2.0, gt=0, le=1000.0,
         description="N/m (= mN/mm): the load's slope over the stations after the first: held")
     max_load: float = Field(
-        default=0.4, gt=0, le=5.0,
-        description="N: stop the tug at once, held (well under the grasp's tear force)")
+        default=0.4, gt=0, le=1.0,
+        description="N: stop the tug at once, not free (under the twin grasp's 1.2 N tear)")
     tolerance: Length = Field(default=0.0003, gt=0, description="a station counts as reached")
     closed_below: Angle = Field(default=math.radians(5.0),
                                 description="jaw at or below this with no effort: grasp lost")
@@ -228,7 +235,9 @@ class FeelTraction(Skill[FeelTractionParams]):
                 return self._conclude(arm, None, rise, stiffness,
                                       f"the tug stopped at {self._distances[-1] * 1e3:.0f} mm "
                                       f"({refused})")
-            return self._conclude(arm, False, rise, stiffness,
+            # judged on the stations reached, as a whole tug would be
+            stiff = stiffness is not None and stiffness >= p.held_stiffness
+            return self._conclude(arm, stiff, rise, stiffness,
                                   f"; the workspace ended the tug at "
                                   f"{self._distances[-1] * 1e3:.0f} mm")
         self._phase = "move"
@@ -256,7 +265,7 @@ class FeelTraction(Skill[FeelTractionParams]):
         elif held:
             said = (f"not free: it pulls back more the farther it goes, held or stretching "
                     f"({felt}; from {p.held_rise:.3f} N or {p.held_stiffness:.1f} mN/mm, or at "
-                    f"{p.max_load:.2f} N)")
+                    f"{p.max_load:.2f} N){note}")
         else:
             said = (f"free: nothing pulls back ({felt}, under {p.held_rise:.3f} N and "
                     f"{p.held_stiffness:.1f} mN/mm){note}")

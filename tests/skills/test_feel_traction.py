@@ -10,9 +10,11 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from executive.devices.interfaces import Wrench
 from executive.geometry import Pose
+from executive.motion import MotionLimits, WorkspaceEnvelope
 from executive.supervisor import RunState
 from executive.testing import Rig
 from executive.testing.harness import RIG_REGISTRATIONS
@@ -60,8 +62,8 @@ def tissue(rig: Rig, resist: Callable[[float], float]) -> None:
 
 
 def feeling(resist: Callable[[float], float], params: dict[str, object] | None = None,
-            tree: str | None = None, scenes: LiveScenes | None = None) -> Rig:
-    rig = rig_with(tree or one_skill_tree("feel_traction", params or FEEL), scenes)
+            tree: str | None = None, scenes: LiveScenes | None = None, **options: object) -> Rig:
+    rig = rig_with(tree or one_skill_tree("feel_traction", params or FEEL), scenes, **options)
     rig.arms["psm2"].jaw.holding_tissue = True
     tissue(rig, resist)
     return rig
@@ -138,6 +140,33 @@ def test_a_load_past_max_load_stops_at_once() -> None:
     # nothing tugged: the start was the only station
     assert all(float(np.linalg.norm(RIG_REGISTRATIONS["psm2"].inverse().apply(g.position)
                                     - start)) < 3e-4 for g in rig.arms["psm2"].servo_goals)
+
+
+#: The rig's forceps stands at camera z 95 mm and tugs toward the camera: this envelope
+#: refuses the station 8 mm into the tug and takes the one at 6 mm.
+SHALLOW = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.06, -0.06, 0.0885),
+                                                   max_xyz=(0.06, 0.06, 0.16)))
+
+
+@pytest.mark.parametrize(("stiffness", "verdict_starts"), [
+    (0.0, "free: nothing pulls back (the load rose 0.000 N over a 6 mm tug"),
+    (2.5, "not free: it pulls back more the farther it goes, held or stretching (the load rose "
+          "0.010 N over a 6 mm tug"),
+])
+def test_a_tug_the_workspace_ends_is_judged_on_the_stations_reached(
+        stiffness: float, verdict_starts: str) -> None:
+    rig = run(feeling(lambda d: drag(d) + stiffness * max(d - STEP, 0.0),
+                      motion_limits=SHALLOW))
+    detail = end_of(rig)["detail"]
+    assert detail.startswith(verdict_starts), detail
+    assert detail.endswith("; the workspace ended the tug at 6 mm")
+
+
+@pytest.mark.parametrize("unsafe", [{"step": 0.006}, {"steps": 9}, {"max_load": 1.5}])
+def test_the_tug_caps_are_bounded(unsafe: dict[str, float]) -> None:
+    """DESIGN §8.6: at most 5 mm a step, 40 mm in all, and a load cap under the tear force."""
+    with pytest.raises(ValidationError):
+        FeelTractionParams(arm="psm2", **unsafe)  # type: ignore[arg-type]
 
 
 def test_the_thresholds_are_parameters() -> None:
