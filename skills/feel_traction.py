@@ -77,6 +77,10 @@ class FeelTractionParams(BaseModel):
 
     arm: str
     along: ToolAxis = Field(default="-z", description="tug direction, a tool axis")
+    then: tuple[ToolAxis, ...] = Field(
+        default=(), max_length=5,
+        description="further tug directions, each from the start, felt while those before "
+                    "felt free; free only when every one does")
     # DESIGN §8.6's pull caps: at most 5 mm a step and 40 mm in all (docs/safety.md)
     step: Length = Field(default=0.002, gt=0, le=0.005, description="tugged between stations")
     steps: int = Field(default=5, ge=3, le=8, description="stations after the start")
@@ -150,12 +154,22 @@ class FeelTraction(Skill[FeelTractionParams]):
             return
         arm = self.arm(p.arm)
         self._start = arm.measured_cp()
-        self._direction = tool_axis(self._start.rotation, p.along)
+        self._axes: list[str] = [p.along, *p.then]
+        self._felt: list[str] = []  # what each direction felt free so far said
+        self._begin(0)
+        self._goal = self._start
+
+    def _begin(self, index: int) -> None:
+        """Start feeling along the ``index``-th direction, from the start pose."""
+        self._axis = index
+        self._direction = tool_axis(self._start.rotation, self._axes[index])
+        self._distances, self._loads, self._readings = [], [], []
+        self._last_stamp = None
+        self._phase = "settle"
+        self._settled_at = self.now() + self.params.settle
         # The first station must be reachable, or nothing moves; later ones the workspace
         # refuses end the tug with the stations reached.
-        arm.driver.check_target(self._station(1))
-        self._goal = self._start
-        self._settled_at = self.now() + p.settle
+        self.arm(self.params.arm).driver.check_target(self._station(1))
 
     def _standing_verdict(self) -> tuple[bool, str] | None:
         """The last felt verdict where nothing has been cut since (the same sac on the same
@@ -205,6 +219,15 @@ class FeelTraction(Skill[FeelTractionParams]):
             if self._phase == "return":
                 assert self._verdict is not None
                 free, said = self._verdict
+                if free and self._axis + 1 < len(self._axes):
+                    self._felt.append(said)
+                    try:
+                        self._begin(self._axis + 1)
+                    except TargetRefused as refused:
+                        return self._finish(None, 0.0, None, [], f"the tug along "
+                                            f"{self._axes[self._axis + 1]} was refused "
+                                            f"({refused})")
+                    return Status.RUNNING
                 return self.succeed(said) if free else self.fail(said)
             self._phase = "settle"
             self._settled_at = now + p.settle
@@ -247,30 +270,48 @@ class FeelTraction(Skill[FeelTractionParams]):
 
     def _conclude(self, arm: ArmHandle, held: bool | None, rise: float,
                   stiffness: float | None, note: str) -> Status:
-        """Record the verdict, then go back to the start; the skill ends there."""
+        """Judge this direction, then go back to the start: there the next direction begins
+        (this one felt free and another is left) or the skill ends with the verdict."""
         p = self.params
         tug = self._distances[-1]
         free = held is False
-        self.blackboard.write(TRACTION_KEY, {
-            "free": free if held is not None else None, "by": "load",
-            "rise_n": round(rise, 4),
-            "stiffness_n_per_m": None if stiffness is None else round(stiffness, 3),
-            "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
-            "cut": self._cut_count(), "t": self.now()})
         felt = (f"the load rose {rise:.3f} N over a {tug * 1e3:.0f} mm tug"
                 + ("" if stiffness is None  # N/m = mN/mm; + 0.0 writes a flat -0.0 as 0.0
                     else f", {round(stiffness, 1) + 0.0:.1f} mN/mm after the first step"))
+        along = f" along {self._axes[self._axis]}" if len(self._axes) > 1 else ""
         if held is None:
-            said = f"traction not felt: {note}; {felt}"
+            said = f"traction not felt{along}: {note}; {felt}"
         elif held:
-            said = (f"not free: it pulls back more the farther it goes, held or stretching "
-                    f"({felt}; from {p.held_rise:.3f} N or {p.held_stiffness:.1f} mN/mm, or at "
-                    f"{p.max_load:.2f} N){note}")
+            said = (f"not free{along}: it pulls back more the farther it goes, held or "
+                    f"stretching ({felt}; from {p.held_rise:.3f} N or {p.held_stiffness:.1f} "
+                    f"mN/mm, or at {p.max_load:.2f} N){note}")
         else:
-            said = (f"free: nothing pulls back ({felt}, under {p.held_rise:.3f} N and "
+            said = (f"free: nothing pulls back{along} ({felt}, under {p.held_rise:.3f} N and "
                     f"{p.held_stiffness:.1f} mN/mm){note}")
+        last = not free or self._axis + 1 == len(self._axes)
+        if last:
+            self._write(held, rise, stiffness, tug)
+            if free and self._felt:
+                said = "; ".join([*self._felt, said])
         self._verdict = (free, said)
         self._phase = "return"
         self._goal = self._start
         arm.servo_cp(self._start, max_speed=p.speed)
         return Status.RUNNING
+
+    def _write(self, held: bool | None, rise: float, stiffness: float | None,
+               tug: float) -> None:
+        """The verdict on the blackboard: the deciding direction's figures."""
+        self.blackboard.write(TRACTION_KEY, {
+            "free": (held is False) if held is not None else None, "by": "load",
+            "along": self._axes[: self._axis + 1], "rise_n": round(rise, 4),
+            "stiffness_n_per_m": None if stiffness is None else round(stiffness, 3),
+            "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
+            "cut": self._cut_count(), "t": self.now()})
+
+    def _finish(self, held: bool | None, rise: float, stiffness: float | None,
+                loads: list[float], note: str) -> Status:
+        """End at once, back at the start: a later direction could not be felt."""
+        self._loads = loads
+        self._write(held, rise, stiffness, 0.0)
+        return self.fail(f"traction not felt: {note}")

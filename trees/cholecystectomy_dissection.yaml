@@ -226,12 +226,17 @@ root:
                           - condition: holding
                             name: sac_held
                             params: {arm: psm2}
+                          # Along the pull, then both ways along the boundary (the aligned
+                          # forceps' y is the surface frame's primary axis): the firm neck 40 mm
+                          # off pulls back through the slack sac only when the tug goes away
+                          # from it (builtin seed 30 at 102 s: felt free along the pull alone,
+                          # the neck holding; the view showed it, the rounds went on).
                           - timeout:
-                              duration: 40 s
+                              duration: 120 s
                               child:
                                 skill: feel_traction
                                 name: feel_for_attachment
-                                params: {arm: psm2}
+                                params: {arm: psm2, then: ["+y", "-y"]}
                           - condition: separated
                             name: felt_free
                             params: {min_points: 3, frames: 1, dissected: {},

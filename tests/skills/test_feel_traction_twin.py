@@ -18,10 +18,15 @@ from tests.sim.conftest import grasp_at, grasp_target, pull
 FEEL = {"arm": "psm2", "along": "-x", "speed": "5 mm/s"}
 
 
-def feel_tree() -> str:
-    leaf = {"skill": "feel_traction", "name": "under_test", "params": FEEL}
+#: As the main tree feels: along the pull, then both ways along the sac's long axis (world x,
+#: the set-up forceps' tool y).
+FEEL3 = {**FEEL, "then": ["+y", "-y"]}
+
+
+def feel_tree(params: dict[str, object] = FEEL3) -> str:
+    leaf = {"skill": "feel_traction", "name": "under_test", "params": params}
     return json.dumps({"name": "t", "version": 1,
-                       "root": {"timeout": {"duration": "40 s", "child": leaf}}})
+                       "root": {"timeout": {"duration": "80 s", "child": leaf}}})
 
 
 def pulled_leaving(keep: set[int] | None) -> object:
@@ -42,8 +47,8 @@ def pulled_leaving(keep: set[int] | None) -> object:
 
 
 def felt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, keep: set[int] | None,
-         seed: int = 3) -> dict[str, object]:
-    run = run_twin(tmp_path, monkeypatch, feel_tree(), max_duration=60.0, seed=seed,
+         seed: int = 3, params: dict[str, object] = FEEL3) -> dict[str, object]:
+    run = run_twin(tmp_path, monkeypatch, feel_tree(params), max_duration=100.0, seed=seed,
                    before=pulled_leaving(keep))  # type: ignore[arg-type]
     (end,) = [e for e in run.named("node.end") if str(e["node"]).endswith("under_test")]
     return {"outcome": run.outcome, **end}
@@ -52,25 +57,31 @@ def felt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, keep: set[int] | None,
 def test_a_freed_sac_is_felt_free(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     end = felt(tmp_path, monkeypatch, keep=set())
     assert end["outcome"] == "succeeded", end
-    assert str(end["detail"]).startswith("free: nothing pulls back"), end
+    assert str(end["detail"]).startswith("free: nothing pulls back along -x"), end
+    assert "along +y" in str(end["detail"])
+    assert "along -y" in str(end["detail"])
 
 
 def test_a_sac_held_by_one_link_is_felt_held(tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     end = felt(tmp_path, monkeypatch, keep={5})  # the interface's middle, on a slack link
     assert end["outcome"] == "failed", end
-    assert str(end["detail"]).startswith("not free: it pulls back more the farther it goes"), end
+    assert str(end["detail"]).startswith("not free along -x: it pulls back more"), end
 
 
-@pytest.mark.parametrize("seed", [
-    4,
-    pytest.param(6, marks=pytest.mark.xfail(
-        strict=True, reason="partial: the firm neck alone, 40 mm and more from the forceps, "
-        "pulls back through the whole slack sac; on seed 6 it rose 6 mN over the tug (0.9 "
-        "mN/mm), under the thresholds, and feels free (docs/skills.md, 'Known limits')")),
-])
-def test_the_firm_neck_alone_is_felt_held(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                          seed: int) -> None:
+@pytest.mark.parametrize("seed", [4, 6])
+def test_the_firm_neck_alone_is_felt_not_free(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              seed: int) -> None:
     end = felt(tmp_path, monkeypatch, keep=None, seed=seed)
     assert end["outcome"] == "failed", end
-    assert str(end["detail"]).startswith("not free: it pulls back more the farther it goes"), end
+    assert str(end["detail"]).startswith("not free along "), end
+
+
+@pytest.mark.xfail(strict=True, reason="the limit the tugs along the boundary are for: the "
+                   "firm neck alone, 40 mm and more from the forceps, pulls back through the "
+                   "slack sac only when the tug goes away from it; along the pull alone seed 6 "
+                   "rose 6 mN over the tug (0.9 mN/mm) and felt free (docs/skills.md)")
+def test_the_firm_neck_alone_is_felt_along_the_pull_alone(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    end = felt(tmp_path, monkeypatch, keep=None, seed=6, params=FEEL)
+    assert end["outcome"] == "failed", end

@@ -332,7 +332,7 @@ def test_a_sac_felt_held_is_tugged_once_and_not_called_separated_by_the_feel() -
     feels = [e["detail"] for e in rig.named("node.end")
              if e["node"].endswith("feel_for_attachment")]
     assert len(feels) >= 10, feels  # pass after pass asks
-    tugged = [f for f in feels if f.startswith("not free: it pulls back more the farther")]
+    tugged = [f for f in feels if f.startswith("not free along -z: it pulls back more")]
     assert tugged == feels[:1]
     assert all(f.startswith("felt not free at ") for f in feels[1:])  # the verdict stands
 
