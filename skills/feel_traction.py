@@ -19,7 +19,9 @@ pulls back with its drag alone. This skill makes that test with the arm's CRTK
    stops there: a taut link under the forceps tears the twin's grasp at 1.2 N); **free**
    (SUCCESS) when the whole tug stayed under both. The first step is left out: over it the
    sac's drag reverses and builds up, attached or not;
-3. it goes back to where it started, so the tension is left as found, and ends.
+3. it goes back to where it started, so the tension is left as found; then, where this
+   direction felt free and ``then`` names more, it feels along the next one from there, and
+   ends. Free only when every direction is.
 
 Only *free* is evidence. A load that rises with the tug is a hold, or a freed sac that
 stretches before it slides (its far part resting on the liver): in the twin's task runs of the
@@ -29,8 +31,11 @@ takes a free verdict as separation (while nothing that may be attached shows) an
 one as nothing. Probes (grasp at the grasp point, pull 10-15 mm, cut all but the given
 attachments, tug 2 mm steps, 10 readings a station; docs/sim.md "Forces"): a freed sac flat at
 20-30 mN after the first step; one link beside the forceps, once taut, 0.1 N per mm and more;
-the firm neck alone, 40 mm and more away, 2-10 mN/mm, but 0.9 mN/mm on seed 6, which feels
-free — the test's limit, and why the view must agree.
+the firm neck alone, 40 mm and more away, 2-10 mN/mm along the pull, but 0.9 mN/mm on seed 6,
+which felt free — and so did builtin seed 30 in its task run, the neck 41 mm off. A hold far
+along the sac pulls back when the tug goes *away* from it: the main tree also tugs both ways
+along the boundary (``then: [+y, -y]``, the aligned forceps' y being the surface frame's
+primary axis), and seed 6's neck then reads 5.9 mN/mm along -y. The view must still agree.
 
 On a dVRK without a force sensor ``measured_cf`` is estimated from joint efforts, an order of
 magnitude coarser than these differences: there the test needs a sensor at the tool (the

@@ -324,3 +324,42 @@ def test_a_feel_that_is_not_free_leaves_separation_to_sight() -> None:
     with_map(rig, bare)
     rig.runtime.refresh_scene()
     assert by_sight_and_feel.check(rig.runtime).ok
+
+
+#: As the main tree feels: along the pull, then both ways along the boundary.
+THREE_WAYS = one_skill_tree("feel_traction", {**FEEL, "then": ["+y", "-y"]}, timeout="90 s")
+
+
+def test_a_hold_along_the_boundary_is_felt_though_the_pull_feels_free() -> None:
+    """Builtin twin seed 30 at 102 s: the firm neck 41 mm off felt free along the pull alone;
+    tugged away from it along the boundary it pulls back."""
+    rig = feeling(drag, tree=THREE_WAYS)
+    arm = rig.arms["psm2"]
+    start = arm.true_cp()
+    along_y = start.rotation @ np.array([0.0, 1.0, 0.0])
+
+    def neck(pose: Pose) -> Wrench:
+        # a neck toward -y: tugged +y, away from it, it pulls back 5 mN/mm
+        away = float((pose.position - start.position) @ along_y)
+        return Wrench(-0.005e3 * max(away, 0.0) * along_y, np.zeros(3))
+
+    arm.load = neck
+    run(rig)
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("not free along +y: it pulls back more the farther it goes"), detail
+    felt = verdict(rig)
+    assert felt["free"] is False
+    assert felt["along"] == ["-z", "+y"]  # -y was not needed
+
+
+def test_free_in_every_direction_is_free() -> None:
+    rig = feeling(drag, tree=THREE_WAYS)
+    start = camera_tip(rig, "psm2")
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    detail = end_of(rig)["detail"]
+    for axis in ("-z", "+y", "-y"):
+        assert f"free: nothing pulls back along {axis} " in detail
+    assert verdict(rig)["along"] == ["-z", "+y", "-y"]
+    assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4  # back at the start
