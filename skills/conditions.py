@@ -214,11 +214,15 @@ class Separated(Condition[SeparatedParams]):
         # show nowhere, or the rounds go on. A freed edge still lying where it was attached
         # and cut over is no objection here (builtin twin seed 152: felt free twice, 106 such
         # points, 40 passes): that rule guards the trace, which the load does not need.
+        # And only the feel of this sac: once energy has gone somewhere new since, the view
+        # had shown attached boundary after it (builtin seed 30 felt free along the pull at
+        # 102 s with the neck holding; the rounds then cut on), so it is felt again.
         if (felt and tug is not None and tug.get("free") is True and evidence is not None
+                and dissection is not None and tug.get("cut") == int(dissection.cut.shape[0])
                 and evidence.remaining < self.params.min_points):
             return ConditionResult(True, values={
-                    "traction": dict(tug), "attached_points": evidence.remaining,
-                    "boundary_in_place": evidence.in_place})
+                "traction": dict(tug), "attached_points": evidence.remaining,
+                "boundary_in_place": evidence.in_place})
         if self._last_stamp is None or scene.stamp > self._last_stamp:
             self._last_stamp = scene.stamp
             self._count = self._count + 1 if gone else 0
@@ -246,7 +250,7 @@ class Separated(Condition[SeparatedParams]):
         hidden_note = (f"; {100 * hidden:.0f} % of the contour hidden by instruments"
                        if hidden > self.params.max_occluded else "")
         if felt and tug is not None:
-            held = f"; the last tug felt it {'free' if tug.get('free') else 'held'}"
+            held = f"; the last tug felt it {'free' if tug.get('free') else 'not free'}"
         elif tug is not None:
             held = f"; the last tug found it held ({tug.get('fraction')} of the tug)"
         elif self.params.traction_key is not None:

@@ -363,3 +363,22 @@ def test_free_in_every_direction_is_free() -> None:
         assert f"free: nothing pulls back along {axis} " in detail
     assert verdict(rig)["along"] == ["-z", "+y", "-y"]
     assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4  # back at the start
+
+
+def test_a_free_feel_counts_only_until_energy_goes_somewhere_new() -> None:
+    """Builtin twin seed 30 felt free along the pull at 102 s with the firm neck holding; the
+    view showed its stretch attached and the rounds cut on. Such a verdict must not stand in
+    once nothing attached shows any more: the sac is felt again."""
+    felt_and_seen = Separated(SeparatedParams(  # type: ignore[arg-type]
+        min_points=3, frames=1, dissected={}, traction_key=TRACTION_KEY))
+    rig = felt_before(feeling(drag, scenes=LiveScenes(Sac(follows=0.0))), HALF_CUT, free=True)
+    rig.runtime.refresh_scene()
+    assert felt_and_seen.check(rig.runtime).ok  # felt on this map: separation
+    more_cut = DissectionMap(BOUNDARY, cut=BOUNDARY[:20])
+    with_map(rig, more_cut)
+    rig.clock.advance(0.1)
+    rig.runtime.refresh_scene()
+    result = felt_and_seen.check(rig.runtime)
+    assert not result.ok
+    assert result.reason.endswith("under gallbladder when last seen; separated in 0 of 1 "
+                                  "consecutive Scenes")
