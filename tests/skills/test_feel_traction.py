@@ -34,7 +34,7 @@ from tests.skills.kit import (
     safe_stops,
 )
 from tests.skills.test_dissection_skills import BOUNDARY, with_map
-from tests.skills.test_expose_map import HALF_CUT, Sac
+from tests.skills.test_expose_map import HALF_CUT, Sac, deepest_tug
 
 FEEL = {"arm": "psm2", "speed": "5 mm/s"}
 STEP = 0.002
@@ -73,12 +73,6 @@ def verdict(rig: Rig) -> dict[str, object]:
     value = rig.runtime.blackboard.read(TRACTION_KEY)
     assert isinstance(value, dict)
     return value
-
-
-def deepest_tug(rig: Rig, start: np.ndarray) -> float:
-    to_camera = RIG_REGISTRATIONS["psm2"].inverse()
-    return max(float(np.linalg.norm(to_camera.apply(goal.position) - start))
-               for goal in rig.arms["psm2"].servo_goals)
 
 
 def test_a_sac_that_pulls_back_with_its_drag_alone_is_free_and_the_forceps_returns() -> None:
