@@ -246,10 +246,10 @@ class SimPSM:
 
     def measured_cf(self) -> Stamped[Wrench]:
         """The world's load on the tool tip, base frame, with noise; one draw per measurement
-        (a frozen or stale arm repeats its last reading, as its other measurements do)."""
+        (a stale arm repeats its last reading, as its other measurements do; a frozen one
+        keeps measuring, as they do)."""
         stamp = self._stamp
-        if self._force_cache is not None and (self._force_cache[0] == stamp
-                                              or self._stale or self._frozen):
+        if self._force_cache is not None and (self._force_cache[0] == stamp or self._stale):
             return Stamped(self._force_cache[1], self._force_cache[0])
         world = np.zeros(3) if self._load_source is None else self._load_source()
         force = self.base_in_world.rotation.T @ world
