@@ -35,6 +35,7 @@ from tests.skills.kit import (
 )
 from tests.skills.test_dissection_skills import BOUNDARY, with_map
 from tests.skills.test_expose_map import HALF_CUT, Sac, deepest_tug
+from tests.skills.test_traction_check import verdict
 
 FEEL = {"arm": "psm2", "speed": "5 mm/s"}
 STEP = 0.002
@@ -67,12 +68,6 @@ def feeling(resist: Callable[[float], float], params: dict[str, object] | None =
     rig.arms["psm2"].jaw.holding_tissue = True
     tissue(rig, resist)
     return rig
-
-
-def verdict(rig: Rig) -> dict[str, object]:
-    value = rig.runtime.blackboard.read(TRACTION_KEY)
-    assert isinstance(value, dict)
-    return value
 
 
 def test_a_sac_that_pulls_back_with_its_drag_alone_is_free_and_the_forceps_returns() -> None:
