@@ -93,12 +93,22 @@ class Rig:
 
         ``options`` are those of :meth:`from_loaded`.
         """
-        folder = directory or Path(tempfile.mkdtemp(prefix="surgex-rig-"))
+        if directory is not None:
+            loaded = cls._load_text(text, directory, skills, conditions)
+        else:
+            # The loaded tree keeps its source lines for positioned messages, so the file is
+            # not needed once loaded; a kept temporary folder per rig filled /tmp by thousands.
+            with tempfile.TemporaryDirectory(prefix="surgex-rig-") as folder:
+                loaded = cls._load_text(text, Path(folder), skills, conditions)
+        return cls.from_loaded(loaded, skills=skills, conditions=conditions, **options)
+
+    @staticmethod
+    def _load_text(text: str, folder: Path, skills: Registry[Any] | None,
+                   conditions: Registry[Any] | None) -> LoadedTree:
         path = folder / "tree.yaml"
         path.write_text(text)
-        loaded = load_tree(path, skills=skills or registry.skills,
-                           conditions=conditions or registry.conditions)
-        return cls.from_loaded(loaded, skills=skills, conditions=conditions, **options)
+        return load_tree(path, skills=skills or registry.skills,
+                         conditions=conditions or registry.conditions)
 
     @classmethod
     def from_loaded(
