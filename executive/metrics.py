@@ -7,6 +7,12 @@ Per round (a pass of a ``repeat`` node, DESIGN §7):
   and the RMSE of the points about it. The paper: "We fitted a cubic spline to the recorded
   boundary points … computing the residual mean squared error (RMSE) between the points and the
   fitted curve."
+* ``scene_rmse_mm`` — not the paper's: the median over the round's Scenes of each Scene's own
+  RMSE about its own spline, the boundary's roughness within one view. What ``rmse_mm`` holds
+  beyond it is the boundary moving during the round: in the twin, the freed edge that springs
+  back toward the forceps as attachments are cut and goes on being seen beside the liver
+  (seed 30's first round: ``rmse_mm`` 4.2, ``scene_rmse_mm`` 0.5, the attached vertices
+  themselves still to 0.12 mm; docs/status.md, thirteenth session).
 * ``distance_mm`` — the PCH's travel during the round (sum of tick-to-tick displacements of its
   estimated true tip).
 * ``duration_s`` — run-clock time of the round.
@@ -117,9 +123,11 @@ class RoundRecord:
     def summary(self) -> dict[str, Any]:
         points = np.concatenate(self.boundary_points) if self.boundary_points else np.zeros((0, 3))
         rmse = spline_rmse(points)
+        per_scene = [r for r in map(spline_rmse, self.boundary_points) if r is not None]
         return {
             "round": self.index,
             "rmse_mm": None if rmse is None else round(rmse * 1e3, 4),
+            "scene_rmse_mm": round(float(np.median(per_scene)) * 1e3, 4) if per_scene else None,
             "distance_mm": round(self.distance * 1e3, 3),
             "duration_s": None if self.end is None else round(self.end - self.start, 3),
             "boundary_samples": len(points),
@@ -211,11 +219,14 @@ class MetricsCollector:
         gt = self.ground_truth
         rounds = [r.summary() for r in self.rounds]
         rmses = [r["rmse_mm"] for r in rounds if r["rmse_mm"] is not None]
+        scene_rmses = [r["scene_rmse_mm"] for r in rounds if r["scene_rmse_mm"] is not None]
         return {
             "outcome": outcome,
             "rounds": len(self.rounds),
             "per_round": rounds,
             "mean_rmse_mm": round(float(np.mean(rmses)), 4) if rmses else None,
+            "mean_scene_rmse_mm": (round(float(np.mean(scene_rmses)), 4) if scene_rmses
+                                   else None),
             "separation_fraction": None if gt is None else round(1.0 - gt.attached_fraction, 4),
             # With ground truth, how many attachments still hold: a run the tree called
             # "succeeded" with any left is a false separation (the CLI says so).

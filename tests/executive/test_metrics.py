@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from executive.metrics import MetricsCollector, spline_rmse
+from executive.metrics import MetricsCollector, RoundRecord, spline_rmse
 from executive.testing import Rig
 
 
@@ -69,3 +69,17 @@ def test_a_whole_round_of_dense_scenes_still_gets_an_rmse() -> None:
     rmse = spline_rmse(points)
     assert rmse is not None
     assert rmse == pytest.approx(sigma * np.sqrt(2), rel=0.1)
+
+
+def test_a_boundary_that_moves_during_the_round_is_told_from_a_rough_one() -> None:
+    # Every Scene sees a smooth boundary, but halfway through the round it lies 3 mm across
+    # from where it was (the twin's freed edge springing back as attachments are cut): the
+    # paper's pooled RMSE takes the move (±1.5 mm about the mean), the per-Scene figure does not.
+    shift = np.array([0.0, 0.003, 0.0])
+    scenes = [curve() for _ in range(10)] + [curve() + shift for _ in range(10)]
+    summary = RoundRecord(1, "round", 0.0, boundary_points=scenes).summary()
+    assert summary["rmse_mm"] == pytest.approx(1.5, rel=0.05)
+    assert summary["scene_rmse_mm"] < 0.02
+    rough = RoundRecord(2, "round", 0.0, boundary_points=[
+        curve() + np.random.default_rng(k).normal(0, 2e-4, (200, 3)) for k in range(5)]).summary()
+    assert rough["scene_rmse_mm"] == pytest.approx(rough["rmse_mm"], rel=0.15)
