@@ -13,29 +13,35 @@ pulls back with its drag alone. This skill makes that test with the arm's CRTK
    ``step`` of the tug along ``along`` (the pull direction, ``-z``), ``settle`` after arriving
    (the tissue follows with a lag), up to ``steps`` steps; the load is the force component
    that resists the tug;
-2. **not free** (FAILURE) as soon as the load has risen ``held_rise`` from the first step on,
-   or, over the whole tug, when its slope (least squares over the stations from the first step
-   on) reaches ``held_stiffness``, or at once where the load exceeds ``max_load`` (the tug
-   stops there: a taut link under the forceps tears the twin's grasp at 1.2 N); **free**
-   (SUCCESS) when the whole tug stayed under both. The first step is left out: over it the
-   sac's drag reverses and builds up, attached or not;
+2. **not free** (FAILURE) when the load still rises at the end of the whole tug: its slope
+   (least squares) over the last ``tail`` stations reaches ``held_stiffness``; or at once where
+   it has risen ``held_rise`` from the first step on or exceeds ``max_load`` (the tug stops
+   there: a taut link under the forceps tears the twin's grasp at 1.2 N). **Free** (SUCCESS)
+   when the load has levelled off by the end of the tug. The first step is left out: over it
+   the sac's drag reverses and builds up, attached or not; and a freed sac whose far part rests
+   on the liver stretches for a while before it slides, so its load rises and then stays or
+   falls, where a hold's keeps rising (below);
 3. it goes back to where it started, so the tension is left as found; then, where this
    direction felt free and ``then`` names more, it feels along the next one from there, and
    ends. Free only when every direction is.
 
-Only *free* is evidence. A load that rises with the tug is a hold, or a freed sac that
-stretches before it slides (its far part resting on the liver): in the twin's task runs of the
-twelfth session every feel came after the last cut, and three of eight rose 4-13 mN/mm (builtin
-136, 149, 153) while five stayed flat within ±2 mN/mm at 0.05-0.29 N. ``separated`` therefore
-takes a free verdict as separation (while nothing that may be attached shows) and a not-free
-one as nothing. Probes (grasp at the grasp point, pull 10-15 mm, cut all but the given
-attachments, tug 2 mm steps, 10 readings a station; docs/sim.md "Forces"): a freed sac flat at
-20-30 mN after the first step; one link beside the forceps, once taut, 0.1 N per mm and more;
-the firm neck alone, 40 mm and more away, 2-10 mN/mm along the pull, but 0.9 mN/mm on seed 6,
-which felt free — and so did builtin seed 30 in its task run, the neck 41 mm off. A hold far
-along the sac pulls back when the tug goes *away* from it: the main tree also tugs both ways
-along the boundary (``then: [+y, -y]``, the aligned forceps' y being the surface frame's
-primary axis), and seed 6's neck then reads 5.9 mN/mm along -y. The view must still agree.
+Only *free* is evidence. Judged over the whole tug (the twelfth session's rule, 10 mm, its
+rise and slope from the first step on), three of eight freed sacs read not free, rising
+4-13 mN/mm (builtin 136, 149, 153); tugged 16 mm they level off: 136 rose 31 → 124 mN in 6 mm
+and fell to 96 by 16 mm, 153 rose to 76 mN by 8 mm and stayed, while the holds rose to the
+0.4 N stop (107: 171 → 414 mN in 12 mm; 154 in 10 mm; thirteenth session, docs/status.md).
+Not free is still no proof of a hold. ``separated`` takes a free verdict as separation (while
+nothing that may be attached shows) and a not-free one as nothing.
+
+Probes (grasp at the grasp point, pull 10-15 mm, cut all but the given attachments, tug 2 mm
+steps, 10 readings a station; docs/sim.md "Forces"): a freed sac flat at 20-30 mN after the
+first step; one link beside the forceps, once taut, 0.1 N per mm and more; the firm neck alone,
+40 mm and more away, 2-10 mN/mm along the pull. Tugged 10 mm, seed 6's neck rose 0.9 mN/mm and
+felt free, and so did builtin seed 30 in its task run with the neck 41 mm off; tugged 16 mm,
+their last 6 mm read 2.5 and 5.9 mN/mm (not free), but the margin over 2 mN/mm is thin (a
+freed sac, builtin 148, read 1.85). A hold far along the sac pulls back harder when the tug
+goes *away* from it, so the main tree also tugs both ways along the boundary (``then: [+y,
+-y]``, the aligned forceps' y being the surface frame's primary axis). The view must agree.
 
 On a dVRK without a force sensor ``measured_cf`` is estimated from joint efforts, an order of
 magnitude coarser than these differences: there the test needs a sensor at the tool (the
@@ -63,7 +69,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from py_trees.common import Status
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from executive.errors import TargetRefused
 from executive.geometry import Pose
@@ -74,7 +80,7 @@ from skills.frames import ToolAxis, tool_axis
 from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
 from skills.traction_check import TRACTION_KEY
 
-__all__ = ["FeelTraction", "FeelTractionParams", "load_verdict"]
+__all__ = ["FeelTraction", "FeelTractionParams", "load_verdict", "tail_stiffness"]
 
 
 class FeelTractionParams(BaseModel):
@@ -88,18 +94,21 @@ class FeelTractionParams(BaseModel):
                     "felt free; free only when every one does")
     # DESIGN §8.6's pull caps: at most 5 mm a step and 40 mm in all (docs/safety.md)
     step: Length = Field(default=0.002, gt=0, le=0.005, description="tugged between stations")
-    steps: int = Field(default=5, ge=3, le=8, description="stations after the start")
+    steps: int = Field(default=8, ge=3, le=8, description="stations after the start")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
     settle: Duration = Field(default=0.3, ge=0, le=5.0,
                              description="wait after arriving before readings count")
     samples: int = Field(default=10, ge=1, le=100,
                          description="distinct load readings averaged at each station")
     held_rise: float = Field(
-        default=0.02, gt=0, le=1.0,
-        description="N: the resisting load rose this much from the first step on: held")
+        default=0.1, gt=0, le=1.0,
+        description="N: the resisting load rose this much from the first step on: held, and "
+                    "the tug stops (the freed sacs' rose up to 35 mN before they slid)")
     held_stiffness: float = Field(
         default=2.0, gt=0, le=1000.0,
-        description="N/m (= mN/mm): the load's slope over the stations after the first: held")
+        description="N/m (= mN/mm): the load's slope over the last `tail` stations: held")
+    tail: int = Field(default=4, ge=3, le=8,
+                      description="the last stations, after the first step, whose slope counts")
     max_load: float = Field(
         default=0.4, gt=0, le=1.0,
         description="N: stop the tug at once, not free (under the twin grasp's 1.2 N tear)")
@@ -108,32 +117,46 @@ class FeelTractionParams(BaseModel):
                                 description="jaw at or below this with no effort: grasp lost")
     min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
 
+    @model_validator(mode="after")
+    def _tail_within_the_tug(self) -> FeelTractionParams:
+        if self.tail > self.steps:
+            raise ValueError(f"tail ({self.tail} stations) is longer than the tug's {self.steps} "
+                             "stations after the start")
+        return self
+
 
 def load_verdict(distances: list[float], loads: list[float], params: FeelTractionParams
                  ) -> tuple[bool | None, float, float | None]:
     """(held, rise, stiffness) from the resisting load at each station so far (metres, N).
 
     The first step goes into the drag (the sac's friction on the liver reverses and builds up
-    over it, attached or not: a free sac's load rose up to 0.04 N over it in the twin), so rise
-    and stiffness are measured from the station after it. ``held``: True when the load shows a
-    hold, None while the stations cannot tell yet (the tug goes on), False when the whole tug
-    was felt and shows none. ``stiffness`` (N/m) is the least-squares slope over the stations
-    from the first step on, None with fewer than three of them.
+    over it, attached or not: a free sac's load rose up to 0.09 N over it in the twin), so rise
+    and stiffness are measured after it. ``held``: True when the load shows a hold, None while
+    the stations cannot tell yet (the tug goes on), False when the whole tug was felt and its
+    load had levelled off. ``rise`` is the load's change from the first step to now;
+    ``stiffness`` (N/m) the least-squares slope over the last ``tail`` stations, None while
+    fewer than ``tail`` stations follow the first step.
     """
     if loads[-1] >= params.max_load:
         return True, loads[-1] - loads[0], None  # from the start: the tug stops here
     if len(loads) < 2:
         return None, 0.0, None
     rise = loads[-1] - loads[1]
-    stiffness = None
-    if len(loads) >= 4:
-        stiffness = float(np.polyfit(distances[1:], loads[1:], 1)[0])
+    stiffness = tail_stiffness(distances, loads, params.tail)
     if rise >= params.held_rise:
         return True, rise, stiffness
     complete = len(loads) == params.steps + 1
     if not complete:
         return None, rise, stiffness
     return (stiffness is not None and stiffness >= params.held_stiffness), rise, stiffness
+
+
+def tail_stiffness(distances: list[float], loads: list[float], tail: int) -> float | None:
+    """The load's least-squares slope (N/m) over the last ``tail`` stations, leaving out the
+    start (the first step's drag); None with fewer stations than that after it."""
+    if len(loads) - 1 < tail:
+        return None
+    return float(np.polyfit(distances[-tail:], loads[-tail:], 1)[0])
 
 
 class FeelTraction(Skill[FeelTractionParams]):
@@ -259,12 +282,12 @@ class FeelTraction(Skill[FeelTractionParams]):
         try:
             arm.driver.check_target(self._station(len(self._loads)))
         except TargetRefused as refused:
-            if len(self._loads) < 4:
+            if stiffness is None:
                 return self._conclude(arm, None, rise, stiffness,
                                       f"the tug stopped at {self._distances[-1] * 1e3:.0f} mm "
                                       f"({refused})")
             # judged on the stations reached, as a whole tug would be
-            stiff = stiffness is not None and stiffness >= p.held_stiffness
+            stiff = stiffness >= p.held_stiffness
             return self._conclude(arm, stiff, rise, stiffness,
                                   f"; the workspace ended the tug at "
                                   f"{self._distances[-1] * 1e3:.0f} mm")
@@ -282,7 +305,8 @@ class FeelTraction(Skill[FeelTractionParams]):
         free = held is False
         felt = (f"the load rose {rise:.3f} N over a {tug * 1e3:.0f} mm tug"
                 + ("" if stiffness is None  # N/m = mN/mm; + 0.0 writes a flat -0.0 as 0.0
-                    else f", {round(stiffness, 1) + 0.0:.1f} mN/mm after the first step"))
+                    else f", {round(stiffness, 1) + 0.0:.1f} mN/mm over its last "
+                         f"{(p.tail - 1) * p.step * 1e3:.0f} mm"))
         along = f" along {self._axes[self._axis]}" if len(self._axes) > 1 else ""
         if held is None:
             said = f"traction not felt{along}: {note}; {felt}"

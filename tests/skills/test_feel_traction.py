@@ -76,19 +76,44 @@ def test_a_sac_that_pulls_back_with_its_drag_alone_is_free_and_the_forceps_retur
     run(rig)
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     detail = end_of(rig)["detail"]
-    assert detail.startswith("free: nothing pulls back (the load rose 0.000 N over a 10 mm tug, "
-                             "0.0 mN/mm after the first step")
+    assert detail.startswith("free: nothing pulls back (the load rose 0.000 N over a 16 mm tug, "
+                             "0.0 mN/mm over its last 6 mm")
     # the whole tug, in 2 mm steps, then back: the tension is left as it was found
-    assert abs(deepest_tug(rig, start) - 0.010) < 1e-6
+    assert abs(deepest_tug(rig, start) - 0.016) < 1e-6
     assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
     felt = verdict(rig)
     assert felt["free"] is True
     assert felt["by"] == "load"
     loads = felt["loads_n"]
     assert isinstance(loads, list)
-    assert len(loads) == 6
+    assert len(loads) == 9
     assert loads[0] == pytest.approx(-0.015, abs=1e-4)  # the first step's drag reversal
-    assert loads[1:] == pytest.approx([0.03] * 5, abs=1e-4)
+    assert loads[1:] == pytest.approx([0.03] * 8, abs=1e-4)
+
+
+def stretch_then_slide(d: float) -> float:
+    """A freed sac whose far part rests on the liver: past the drag it stretches, 30 mN over
+    the next 6 mm, and then slides (builtin twin 153: 49 → 76 mN by 8 mm, then 76-77)."""
+    return drag(d) + 0.030 * min(max(d - STEP, 0.0) / 0.006, 1.0)
+
+
+def stretch_then_give(d: float) -> float:
+    """As 136 read in the twin (31, 93, 117, 124 mN, then down to 96 by 16 mm): it stretches,
+    then slides and its drag falls off."""
+    over = max(d - STEP, 0.0)
+    return drag(d) + 0.030 * min(over / 0.004, 1.0) - 4.0 * max(over - 0.006, 0.0)  # 4 mN/mm
+
+
+@pytest.mark.parametrize("resist", [stretch_then_slide, stretch_then_give])
+def test_a_freed_sac_that_stretches_before_it_slides_is_free(
+        resist: Callable[[float], float]) -> None:
+    """The twelfth session's rule judged the whole tug, and these read not free (136, 153):
+    the load levels off by the end of the tug, where a hold's keeps rising."""
+    rig = run(feeling(resist))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    felt = verdict(rig)
+    assert felt["free"] is True
+    assert float(felt["stiffness_n_per_m"]) < 2.0  # type: ignore[arg-type]
 
 
 def test_a_sac_held_by_a_taut_link_is_held_and_the_tug_stops_there() -> None:
@@ -99,22 +124,23 @@ def test_a_sac_held_by_a_taut_link_is_held_and_the_tug_stops_there() -> None:
     assert rig.state is RunState.FAILED
     detail = end_of(rig)["detail"]
     assert detail.startswith("not free: it pulls back more the farther it goes, held or "
-                             "stretching (the load rose 0.040 N over a 4 mm tug")
+                             "stretching (the load rose 0.120 N over a 8 mm tug")
     assert verdict(rig)["free"] is False
-    # no further than the load needed to tell, and back
-    assert abs(deepest_tug(rig, start) - 0.004) < 1e-6
+    # no further than the 0.1 N rise, and back
+    assert abs(deepest_tug(rig, start) - 0.008) < 1e-6
     assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
 
 
-def test_a_soft_hold_is_told_by_its_stiffness_over_the_whole_tug() -> None:
+def test_a_soft_hold_is_told_by_its_stiffness_at_the_end_of_the_tug() -> None:
     """The firm neck 40 mm and more away pulls back through the whole elastic sac: 2-7 mN/mm in
-    the twin, whose rise over the tug can stay under the rise threshold."""
+    the twin (seed 6 along the pull: 2.5 over the last 6 mm of 16), a rise that stays under the
+    rise threshold."""
     rig = run(feeling(lambda d: drag(d) + 2.2 * max(d - STEP, 0.0)))
     assert rig.state is RunState.FAILED
     detail = end_of(rig)["detail"]
     assert detail.startswith("not free: it pulls back more the farther it goes, held or "
-                             "stretching (the load rose 0.018 N over a 10 mm tug, "
-                             "2.2 mN/mm after the first step")
+                             "stretching (the load rose 0.031 N over a 16 mm tug, "
+                             "2.2 mN/mm over its last 6 mm")
     felt = verdict(rig)
     assert felt["stiffness_n_per_m"] == pytest.approx(2.2, abs=1e-3)
 
@@ -131,24 +157,33 @@ def test_a_load_past_max_load_stops_at_once() -> None:
                                     - start)) < 3e-4 for g in rig.arms["psm2"].servo_goals)
 
 
-#: The rig's forceps stands at camera z 95 mm and tugs toward the camera: this envelope
-#: refuses the station 8 mm into the tug and takes the one at 6 mm.
-SHALLOW = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.06, -0.06, 0.0885),
-                                                   max_xyz=(0.06, 0.06, 0.16)))
+def envelope_from(near_z: float) -> MotionLimits:
+    """The rig's forceps stands at camera z 95 mm and tugs toward the camera: an envelope whose
+    near plane is ``near_z`` takes the stations down to it and refuses the next."""
+    return MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.06, -0.06, near_z),
+                                                    max_xyz=(0.06, 0.06, 0.16)))
 
 
 @pytest.mark.parametrize(("stiffness", "verdict_starts"), [
-    (0.0, "free: nothing pulls back (the load rose 0.000 N over a 6 mm tug"),
+    (0.0, "free: nothing pulls back (the load rose 0.000 N over a 10 mm tug"),
     (2.5, "not free: it pulls back more the farther it goes, held or stretching (the load rose "
-          "0.010 N over a 6 mm tug"),
+          "0.020 N over a 10 mm tug"),
 ])
 def test_a_tug_the_workspace_ends_is_judged_on_the_stations_reached(
         stiffness: float, verdict_starts: str) -> None:
     rig = run(feeling(lambda d: drag(d) + stiffness * max(d - STEP, 0.0),
-                      motion_limits=SHALLOW))
+                      motion_limits=envelope_from(0.0845)))  # 10 mm taken, 12 refused
     detail = end_of(rig)["detail"]
     assert detail.startswith(verdict_starts), detail
-    assert detail.endswith("; the workspace ended the tug at 6 mm")
+    assert detail.endswith("; the workspace ended the tug at 10 mm")
+
+
+def test_a_tug_the_workspace_ends_before_its_tail_is_not_judged() -> None:
+    rig = run(feeling(drag, motion_limits=envelope_from(0.0885)))  # 6 mm taken, 8 refused
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("traction not felt: the tug stopped at 6 mm"), detail
+    assert verdict(rig)["free"] is None
 
 
 @pytest.mark.parametrize("unsafe", [{"step": 0.006}, {"steps": 9}, {"max_load": 1.5}])
@@ -166,12 +201,32 @@ def test_the_thresholds_are_parameters() -> None:
 
 def test_load_verdict_waits_for_the_whole_tug_before_calling_it_free() -> None:
     p = FeelTractionParams(arm="psm2")
-    distances = [k * STEP for k in range(6)]
-    flat = [0.03] * 6
-    assert load_verdict(distances[:3], flat[:3], p)[0] is None
+    distances = [k * STEP for k in range(9)]
+    flat = [0.03] * 9
+    assert load_verdict(distances[:6], flat[:6], p)[0] is None
     assert load_verdict(distances, flat, p) == (False, 0.0, pytest.approx(0.0, abs=1e-9))
     # the first step's rise is drag, not a hold
     assert load_verdict(distances[:2], [-0.02, 0.03], p)[0] is None
+
+
+def test_load_verdict_judges_the_end_of_the_tug() -> None:
+    """Builtin twin loads (mN) of the thirteenth session's 16 mm tugs."""
+    p = FeelTractionParams(arm="psm2")
+    distances = [k * STEP for k in range(9)]
+    freed_136 = [31, 93, 117, 124, 117, 114, 109, 103, 96]
+    freed_153 = [60, 49, 57, 65, 75, 76, 76, 77, 76]
+    rising = [60, 49, 57, 65, 75, 80, 85, 90, 95]  # the same start, still rising at the end
+    assert load_verdict(distances, [x * 1e-3 for x in freed_136], p)[0] is False
+    assert load_verdict(distances, [x * 1e-3 for x in freed_153], p)[0] is False
+    assert load_verdict(distances, [x * 1e-3 for x in rising], p)[0] is True
+    # a hold rises 0.1 N from the first step long before the tug's end: held there (107)
+    held_107 = [171, 188, 206, 232, 297]
+    assert load_verdict(distances[:5], [x * 1e-3 for x in held_107], p)[0] is True
+
+
+def test_the_tail_lies_within_the_tug() -> None:
+    with pytest.raises(ValidationError, match="tail"):
+        FeelTractionParams(arm="psm2", steps=3, tail=4)
 
 
 def felt_before(rig: Rig, dissection: DissectionMap, *, free: bool = False) -> Rig:

@@ -77,11 +77,12 @@ def test_the_firm_neck_alone_is_felt_not_free(tmp_path: Path, monkeypatch: pytes
     assert str(end["detail"]).startswith("not free along "), end
 
 
-@pytest.mark.xfail(strict=True, reason="the limit the tugs along the boundary are for: the "
-                   "firm neck alone, 40 mm and more from the forceps, pulls back through the "
-                   "slack sac only when the tug goes away from it; along the pull alone seed 6 "
-                   "rose 6 mN over the tug (0.9 mN/mm) and felt free (docs/skills.md)")
 def test_the_firm_neck_alone_is_felt_along_the_pull_alone(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tugged 10 mm along the pull, seed 6's neck, 40 mm and more from the forceps, rose 6 mN
+    (0.9 mN/mm) and felt free: the limit the tugs along the boundary were added for. Tugged
+    16 mm and judged on its last 6 mm it reads 2.5 mN/mm, not free — by a thin margin over the
+    2 mN/mm threshold, so the tree still tugs along the boundary too (docs/skills.md)."""
     end = felt(tmp_path, monkeypatch, keep=None, seed=6, params=FEEL)
     assert end["outcome"] == "failed", end
+    assert str(end["detail"]).startswith("not free: it pulls back more"), end
