@@ -7,7 +7,9 @@ twin is one backend among others. A backend factory takes the ``options`` mappin
 
 Real hardware must be armed explicitly (DESIGN §8.13): a backend whose ``hardware`` flag is set
 is refused unless the run config says ``hardware_armed: true`` *and* the operator confirms at
-run time.
+run time. ``Session.create`` learns the flag from the backend it was given or had the factory
+build, so a hardware factory may connect but must not enable an arm or switch anything on: a
+refused backend is closed at once (``tests/safety/test_hardware_arming.py``).
 """
 
 from __future__ import annotations
