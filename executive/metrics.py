@@ -16,6 +16,12 @@ Per round (a pass of a ``repeat`` node, DESIGN §7):
 * ``distance_mm`` — the PCH's travel during the round (sum of tick-to-tick displacements of its
   estimated true tip).
 * ``duration_s`` — run-clock time of the round.
+* ``cut_s`` and ``cut_distance_mm`` — the same two while a skill that requests energy runs
+  (``energize``, in parallel with ``follow_boundary`` in the main tree): the paper's "travel
+  distance of the PCH during dissection" and time of "one full boundary dissection". A pass of
+  the main tree's repeat also observes, re-tensions, approaches the start and feels, which
+  the paper's trials did not (seed 30's first pass: 173 mm in 43 s, of which the cut itself
+  is a part; docs/status.md, thirteenth session).
 
 Overall: ``rounds``, ``energy_on_s``, ``operator_interventions``, ``outcome``, and from a ground
 truth when the backend has one (the twin): ``separation_fraction`` (1 − attached fraction),
@@ -35,10 +41,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
+from py_trees.common import Status
 from scipy.interpolate import make_smoothing_spline
 
 from executive.geometry import Pose
 from executive.runtime import Runtime
+from executive.skill import Skill
 from perception.scene import Scene
 
 FloatArray = npt.NDArray[np.float64]
@@ -119,6 +127,8 @@ class RoundRecord:
     end: float | None = None
     boundary_points: list[FloatArray] = field(default_factory=list)
     distance: float = 0.0
+    cut_time: float = 0.0
+    cut_distance: float = 0.0
 
     def summary(self) -> dict[str, Any]:
         points = np.concatenate(self.boundary_points) if self.boundary_points else np.zeros((0, 3))
@@ -130,6 +140,8 @@ class RoundRecord:
             "scene_rmse_mm": round(float(np.median(per_scene)) * 1e3, 4) if per_scene else None,
             "distance_mm": round(self.distance * 1e3, 3),
             "duration_s": None if self.end is None else round(self.end - self.start, 3),
+            "cut_s": round(self.cut_time, 3),
+            "cut_distance_mm": round(self.cut_distance * 1e3, 3),
             "boundary_samples": len(points),
         }
 
@@ -161,6 +173,8 @@ class MetricsCollector:
         self._last_tip: FloatArray | None = None
         self._tip_errors: list[float] = []
         self._tracked_errors: list[float] = []
+        self._energy_skills: list[Skill[Any]] | None = None
+        self._last_tick: float | None = None
         runtime.add_round_listener(self._on_round)
 
     def _on_round(self, index: int, label: str) -> None:
@@ -183,11 +197,29 @@ class MetricsCollector:
             if current is not None and scene.has_boundary:
                 current.boundary_points.append(np.array(scene.boundary_points))
             self._record_tip_errors(scene)
+        now = self.runtime.clock.now()
+        cutting = self._cutting()
+        if current is not None and cutting and self._last_tick is not None:
+            current.cut_time += now - self._last_tick
+        self._last_tick = now
         tip = self._estimated_tip(self.dissect_arm)
         if tip is not None:
             if current is not None and self._last_tip is not None:
-                current.distance += float(np.linalg.norm(tip - self._last_tip))
+                step = float(np.linalg.norm(tip - self._last_tip))
+                current.distance += step
+                if cutting:
+                    current.cut_distance += step
             self._last_tip = tip
+
+    def _cutting(self) -> bool:
+        """A skill that requests energy is running (its status after this tick)."""
+        if self._energy_skills is None:
+            nodes = self.runtime.nodes()
+            if not nodes:
+                return False  # the runner has not registered the tree yet
+            self._energy_skills = [n for n in nodes.values()
+                                   if isinstance(n, Skill) and n.requests_energy]
+        return any(n.status is Status.RUNNING for n in self._energy_skills)
 
     def _estimated_tip(self, arm: str) -> FloatArray | None:
         correction = self.runtime.visual.get(arm)

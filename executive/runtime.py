@@ -24,6 +24,7 @@ import threading
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy.typing as npt
@@ -147,6 +148,10 @@ class Runtime:
 
     def node(self, node_id: str) -> py_trees.behaviour.Behaviour | None:
         return self._nodes.get(node_id)
+
+    def nodes(self) -> Mapping[str, py_trees.behaviour.Behaviour]:
+        """Every node of the running tree by id (empty until the runner is set up)."""
+        return MappingProxyType(self._nodes)
 
     @contextmanager
     def preemptible(

@@ -83,3 +83,46 @@ def test_a_boundary_that_moves_during_the_round_is_told_from_a_rough_one() -> No
     rough = RoundRecord(2, "round", 0.0, boundary_points=[
         curve() + np.random.default_rng(k).normal(0, 2e-4, (200, 3)) for k in range(5)]).summary()
     assert rough["scene_rmse_mm"] == pytest.approx(rough["rmse_mm"], rel=0.15)
+
+
+def test_the_cut_is_timed_and_measured_apart_from_the_rest_of_the_round() -> None:
+    # The paper's distance and duration are those of the dissection; a pass of a repeat also
+    # moves the hook to where the cut starts. Here 4 mm to the start, then a 2 mm cut at
+    # 1 mm/s with energy requested throughout.
+    rig = Rig.from_yaml("""
+name: t
+version: 1
+root:
+  repeat:
+    count: 1
+    child:
+      sequence:
+        children:
+          - timeout:
+              duration: 5 s
+              child: {skill: move_to, params: {arm: psm1, target: [14 mm, 0, 95 mm],
+                                               speed: 5 mm/s, tolerance: 0.05 mm}}
+          - guard:
+              energy: true
+              conditions: [{condition: arm_ready, params: {arm: psm1}}]
+              child:
+                parallel:
+                  policy: one
+                  children:
+                    - timeout:
+                        duration: 10 s
+                        child: {skill: move_to, params: {arm: psm1,
+                                target: [14 mm, 2 mm, 95 mm], speed: 1 mm/s,
+                                tolerance: 0.05 mm}}
+                    - skill: energize
+                      params: {mode: cut, max_on: 5 s}
+""")
+    metrics = MetricsCollector(rig.runtime)
+    rig.runner.on_tick = lambda _runner: metrics.on_tick()
+    rig.start().tick_until(lambda r: r.state.terminal)
+    assert rig.energy.stats.total_on > 1.0  # energy flowed during the cut (1 s activations)
+    (round_,) = metrics.summary(rig.state.value, 0)["per_round"]
+    assert round_["distance_mm"] == pytest.approx(6.0, abs=0.3)
+    assert round_["cut_distance_mm"] == pytest.approx(2.0, abs=0.2)
+    assert round_["cut_s"] == pytest.approx(2.0, abs=0.3)
+    assert round_["duration_s"] > round_["cut_s"] + 0.5
