@@ -10,7 +10,11 @@ the gallbladder surface, to reach the grasping point". Targets:
 
 The goal is the target moved by ``offset`` along the approach direction ``d`` (the tool's
 ``along`` axis, in the camera frame, taken at the start: the tool was aligned before): a
-positive ``offset`` goes past the target (a deeper bite), a negative one stops short.
+positive ``offset`` goes past the target (a deeper bite), a negative one stops short. With
+``deeper_per_miss``, a grasp point approached again after bites that closed on nothing goes
+that much deeper per miss in a row (``grasp``'s ``grasp_misses``), up to ``max_deeper``: a
+surgeon who closed on nothing bites deeper, where the same depth misses again (builtin twin seed
+160: nine bites closed 2.6 mm above the sac, 0.1 mm outside the jaws' reach).
 
 The path keeps to the approach line (the line through the goal along ``d``): while the tip is
 more than ``line_tolerance`` off that line, it moves to the nearest point of the line on its own
@@ -93,6 +97,7 @@ from skills.boundary_targets import first_target, nearest_point
 from skills.conditions import tool_points
 from skills.dissection_map import DissectedParams, dissection_of, remaining
 from skills.frames import ToolAxis, tool_axis
+from skills.grasp import grasp_misses
 from skills.jaw import jaw_age_problem, read_jaw
 from skills.scene_checks import (
     DEFAULT_MAX_SCENE_AGE,
@@ -121,6 +126,12 @@ class ApproachParams(BaseModel):
     along: ToolAxis = Field(default="-x", description="approach direction, a tool axis")
     offset: Length = Field(default=0.0, ge=-0.02, le=0.01,
                            description="goal beyond (+) or short of (-) the target along 'along'")
+    deeper_per_miss: Length = Field(
+        default=0.0, ge=0, le=0.002,
+        description="grasp_point: this much further along 'along' for each 'nothing held' the "
+                    "arm's grasps gave in a row (blackboard grasp_misses)")
+    max_deeper: Length = Field(default=0.002, ge=0, le=0.005,
+                               description="the most deeper_per_miss adds to the offset")
     speed: Speed = Field(default=0.005, gt=0, le=0.02)
     tolerance: Length = Field(default=0.0005, gt=0, le=0.005)
     line_tolerance: Length = Field(default=0.001, gt=0,
@@ -243,6 +254,10 @@ class Approach(Skill[ApproachParams]):
         self._latching: list[FloatArray] = []
         self._latched: FloatArray | None = None
         self._latch_scenes = SceneCounter()
+        self._offset = self.params.offset
+        if self.params.target == "grasp_point" and self.params.deeper_per_miss > 0:
+            misses = grasp_misses(self.runtime.blackboard, self.params.arm)
+            self._offset += min(misses * self.params.deeper_per_miss, self.params.max_deeper)
         if self.params.jaw is not None:
             arm.jaw_servo(self.params.jaw)
 
@@ -305,7 +320,7 @@ class Approach(Skill[ApproachParams]):
                 f"target unstable: {self.params.target} jumped more than "
                 f"{self.params.max_target_jump * 1e3:.1f} mm in {self._rejected} consecutive "
                 "Scenes (occluded or split mask?)")
-        goal = target + self._direction * self.params.offset
+        goal = target + self._direction * self._offset
         arm.driver.check_target(Pose(goal, self._rotation))  # refuse at once, not on arrival
         tip = arm.true_pose().position
         if lost is not None:
@@ -323,7 +338,10 @@ class Approach(Skill[ApproachParams]):
             arm.hold()
             return Status.RUNNING
         if error <= self.params.tolerance and self._correction_settled(arm):
-            return self.succeed(f"at {self.params.target} within {error * 1e3:.2f} mm")
+            deeper = self._offset - self.params.offset
+            return self.succeed(f"at {self.params.target} within {error * 1e3:.2f} mm"
+                                + (f", {deeper * 1e3:.1f} mm deeper after bites that held "
+                                   "nothing" if deeper > 0 else ""))
         arm.servo_to(Pose(waypoint, self._rotation), max_speed=self.params.speed)
         return Status.RUNNING
 

@@ -17,6 +17,12 @@ is decided by the jaw alone, so a stale Scene does not stop it (the tree's guard
 whether it may run at all).
 
 ``irreversible`` is False: a grasp is undone by opening the jaws.
+
+Each verdict is counted on the blackboard key :data:`GRASP_MISSES_KEY` (``grasp_misses``): the
+number of "nothing held" verdicts in a row, 0 after a hold. ``approach``'s ``deeper_per_miss``
+reads it, so a retried bite goes deeper, as a surgeon's does after closing on nothing (builtin
+twin seed 160: nine bites, every one closed 2.6 mm above the sac, 0.1 mm outside the jaws'
+reach, each retry at the same depth; docs/skills.md).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from typing import Any, ClassVar
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from executive.blackboard import Blackboard
 from executive.skill import Skill
 from executive.tree.units import Angle, Duration
 from skills.jaw import holds_tissue, jaw_age_problem, read_jaw
@@ -56,11 +63,18 @@ class GraspParams(BaseModel):
         return self
 
 
+#: Blackboard key: per arm, the "nothing held" verdicts in a row (0 after a hold), written by
+#: every grasp.
+GRASP_MISSES_KEY = "grasp_misses"
+
+
 class Grasp(Skill[GraspParams]):
     """Open, close and verify the hold through the jaw's angle and effort."""
 
     Params = GraspParams
     motion = True
+    reads: ClassVar[tuple[str, ...]] = (GRASP_MISSES_KEY,)
+    writes: ClassVar[tuple[str, ...]] = (GRASP_MISSES_KEY,)
     example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm2"}
 
     def on_start(self) -> None:
@@ -87,10 +101,26 @@ class Grasp(Skill[GraspParams]):
             return Status.RUNNING
         if holds_tissue(reading, self.params.close_angle, self.params.min_hold_gap,
                         self.params.min_effort):
+            self._count_miss(held=True)
             return self.succeed(f"holding tissue: {reading.describe()}")
+        self._count_miss(held=False)
         return self.fail(
             f"nothing held: {reading.describe()} (a hold stops ≥ "
             f"{math.degrees(self.params.min_hold_gap):.0f}° short of the "
             f"{math.degrees(self.params.close_angle):.0f}° command or shows ≥ "
             f"{self.params.min_effort:.2f} N·m)"
         )
+
+    def _count_miss(self, *, held: bool) -> None:
+        arm = self.params.arm
+        misses = 0 if held else grasp_misses(self.runtime.blackboard, arm) + 1
+        self.blackboard.write(GRASP_MISSES_KEY,
+                              {**(self.blackboard.read(GRASP_MISSES_KEY) or {}), arm: misses})
+
+
+def grasp_misses(blackboard: Blackboard, arm: str) -> int:
+    """``arm``'s "nothing held" verdicts in a row so far (0 where no grasp has written one)."""
+    if GRASP_MISSES_KEY not in blackboard.keys:
+        return 0  # no grasp in this tree
+    value = (blackboard.read(GRASP_MISSES_KEY) or {}).get(arm, 0)
+    return value if isinstance(value, int) else 0

@@ -93,6 +93,11 @@ root:
                             target_mode: latch
                             along: "-x"
                             offset: $grasp_depth
+                            # A bite that closed on nothing is retried 1 mm deeper, up to 2 mm
+                            # (builtin seed 160: nine bites closed 2.6 mm above the sac, 0.1 mm
+                            # outside the jaws' reach, each retry at the same depth).
+                            deeper_per_miss: 1 mm
+                            max_deeper: 2 mm
                             speed: $approach_speed
                             tolerance: 0.5 mm
                             jaw: 0 deg

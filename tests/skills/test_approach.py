@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
+import pytest
 
 from executive.geometry import Pose
 from executive.supervisor import RunState
@@ -365,3 +367,62 @@ def test_approach_with_a_standoff_reaches_its_goal_along_the_axis() -> None:
     rig = run(rig_with(one_skill_tree("approach", {**GRASP, "standoff": "3 mm"})))
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     assert np.linalg.norm(camera_tip(rig, "psm2") - grasp_point()) < 0.0008
+
+
+def bite_and_retry(approach: dict[str, object]) -> str:
+    """As the main tree grasps: approach and grasp, retried after lifting off with open jaws."""
+    return json.dumps({"name": "t", "version": 1, "root": {"retry": {
+        "attempts": 3,
+        "recovery": {"sequence": {"children": [
+            {"timeout": {"duration": "5 s", "child": {
+                "skill": "release", "params": {"arm": "psm2", "open_angle": "60 deg"}}}},
+            {"timeout": {"duration": "5 s", "child": {
+                "skill": "retract", "params": {"arm": "psm2", "distance": "5 mm",
+                                               "along": "-z"}}}}]}},
+        "child": {"sequence": {"children": [
+            {"timeout": {"duration": "20 s", "child": {
+                "skill": "approach", "name": "under_test", "params": approach}}},
+            {"timeout": {"duration": "5 s", "child": {
+                "skill": "grasp", "params": {"arm": "psm2"}}}}]}}}}})
+
+
+def shallow_sac(rig: Rig, depth: float) -> None:
+    """Tissue between the jaws only ``depth`` past the Scene's grasp point: what the twin's
+    seed 160 showed (the jaws closed 2.6 mm above the sac's vertices, 0.1 mm out of reach)."""
+    jaw = rig.arms["psm2"].jaw
+    reach = grasp_point()[2] + depth
+    rig.runner.on_tick = lambda _r: setattr(
+        jaw, "holding_tissue", bool(camera_tip(rig, "psm2")[2] >= reach - 2e-4))
+
+
+def test_a_bite_that_held_nothing_is_retried_deeper_until_it_holds() -> None:
+    rig = rig_with(bite_and_retry({**GRASP, "deeper_per_miss": "1 mm", "max_deeper": "2 mm"}))
+    shallow_sac(rig, 0.0015)
+    run(rig, max_ticks=3000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    details = [e["detail"] for e in rig.named("node.end")
+               if str(e["node"]).endswith("under_test")]
+    assert len(details) == 3
+    assert "deeper" not in details[0]
+    assert details[1].endswith("1.0 mm deeper after bites that held nothing")
+    assert details[2].endswith("2.0 mm deeper after bites that held nothing")
+    assert camera_tip(rig, "psm2")[2] == pytest.approx(grasp_point()[2] + 0.002, abs=6e-4)
+
+
+def test_the_same_bite_misses_again_without_deeper_per_miss() -> None:
+    rig = rig_with(bite_and_retry(GRASP))
+    shallow_sac(rig, 0.0015)
+    run(rig, max_ticks=3000)
+    assert rig.state is RunState.FAILED
+    assert rig.runtime.blackboard.read("grasp_misses") == {"psm2": 3}
+
+
+def test_deeper_per_miss_is_capped() -> None:
+    rig = rig_with(one_skill_tree("approach", {**GRASP, "deeper_per_miss": "2 mm",
+                                               "max_deeper": "3 mm"}))
+    board = rig.runtime.blackboard
+    board.declare("grasp_misses")
+    board.write("grasp_misses", {"psm2": 4}, "test")  # four misses: 8 mm, capped at 3
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert np.allclose(camera_tip(rig, "psm2"), grasp_point() + [0, 0, 0.003], atol=6e-4)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
 
 from executive.supervisor import RunState
-from skills.grasp import GraspParams
+from skills.grasp import GRASP_MISSES_KEY, GraspParams, grasp_misses
 from skills.jaw import JawReading, grasp_lost, holds_tissue
 from tests.skills.kit import (
     LiveScenes,
@@ -122,3 +123,36 @@ def test_release_preempted_runs_its_safe_stop() -> None:
     run(rig)
     assert end_of(rig)["reason"] == "preempted"
     assert len(safe_stops(rig)) == 1
+
+
+def retried_grasps(attempts: int) -> str:
+    """``grasp`` under a retry whose recovery opens the jaws again."""
+    return json.dumps({"name": "t", "version": 1, "root": {"retry": {
+        "attempts": attempts,
+        "recovery": {"timeout": {"duration": "5 s", "child": {
+            "skill": "release", "params": {"arm": "psm2", "open_angle": "60 deg"}}}},
+        "child": {"timeout": {"duration": "5 s", "child": {
+            "skill": "grasp", "name": "under_test", "params": GRASP}}}}}})
+
+
+def test_each_grasp_counts_the_bites_that_held_nothing_in_a_row() -> None:
+    rig = run(rig_with(retried_grasps(3)))
+    assert rig.state is RunState.FAILED
+    assert rig.runtime.blackboard.read(GRASP_MISSES_KEY) == {"psm2": 3}
+    assert grasp_misses(rig.runtime.blackboard, "psm2") == 3
+    assert grasp_misses(rig.runtime.blackboard, "psm1") == 0
+
+
+def test_a_hold_resets_the_count() -> None:
+    rig = rig_with(retried_grasps(3))
+    jaw = rig.arms["psm2"].jaw
+    rig.runner.on_tick = lambda _r: setattr(  # tissue between the jaws from the second bite on
+        jaw, "holding_tissue", len(rig.named("node.end")) >= 2)
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert rig.runtime.blackboard.read(GRASP_MISSES_KEY) == {"psm2": 0}
+
+
+def test_without_a_grasp_in_the_tree_nothing_was_missed() -> None:
+    rig = run(rig_with(one_skill_tree("release", {"arm": "psm2"})))
+    assert grasp_misses(rig.runtime.blackboard, "psm2") == 0
