@@ -103,7 +103,7 @@ class FeelTractionParams(BaseModel):
     held_rise: float = Field(
         default=0.1, gt=0, le=1.0,
         description="N: the resisting load rose this much from the first step on: held, and "
-                    "the tug stops (the freed sacs' rose up to 35 mN before they slid)")
+                    "the tug stops (the freed sacs' rose up to 31 mN before they slid)")
     held_stiffness: float = Field(
         default=2.0, gt=0, le=1000.0,
         description="N/m (= mN/mm): the load's slope over the last `tail` stations: held")
@@ -130,10 +130,10 @@ def load_verdict(distances: list[float], loads: list[float], params: FeelTractio
     """(held, rise, stiffness) from the resisting load at each station so far (metres, N).
 
     The first step goes into the drag (the sac's friction on the liver reverses and builds up
-    over it, attached or not: a free sac's load rose up to 0.09 N over it in the twin), so rise
-    and stiffness are measured after it. ``held``: True when the load shows a hold, None while
-    the stations cannot tell yet (the tug goes on), False when the whole tug was felt and its
-    load had levelled off. ``rise`` is the load's change from the first step to now;
+    over it, attached or not: a freed sac's load rose up to 0.15 N over it in a task run, 131),
+    so rise and stiffness are measured after it. ``held``: True when the load shows a hold,
+    None while the stations cannot tell yet (the tug goes on), False when the whole tug was
+    felt and its load had levelled off. ``rise`` is the load's change from the first step to now;
     ``stiffness`` (N/m) the least-squares slope over the last ``tail`` stations, None while
     fewer than ``tail`` stations follow the first step.
     """
