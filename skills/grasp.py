@@ -112,10 +112,10 @@ class Grasp(Skill[GraspParams]):
         )
 
     def _count_miss(self, *, held: bool) -> None:
+        record = dict(self.blackboard.read(GRASP_MISSES_KEY) or {})
         arm = self.params.arm
-        misses = 0 if held else grasp_misses(self.runtime.blackboard, arm) + 1
-        self.blackboard.write(GRASP_MISSES_KEY,
-                              {**(self.blackboard.read(GRASP_MISSES_KEY) or {}), arm: misses})
+        record[arm] = 0 if held else int(record.get(arm, 0)) + 1
+        self.blackboard.write(GRASP_MISSES_KEY, record)
 
 
 def grasp_misses(blackboard: Blackboard, arm: str) -> int:
