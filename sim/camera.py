@@ -94,6 +94,7 @@ class SimStereoCamera:
         labels = self._cfg.labels if labels is None else labels
         keypoints = self._cfg.keypoints if keypoints is None else keypoints
         with self._world.lock:
+            self._world.expose_bed()
             self._ensure_context()
             self._gl.make_current()
             self._update_scene(self._cam_left)

@@ -51,13 +51,22 @@ def _mj_camera_axes(rotation: np.ndarray) -> str:
 BED_LIFT = 0.00005
 
 
+#: Half-thickness of a liver-bed patch (a flat ellipsoid).
+BED_HALF_THICKNESS = 0.00005
+
+
 def _bed_patches(anatomy: Anatomy, radius: float) -> str:
-    """One thin disc per attachment on the liver, hidden until its attachment is cut."""
+    """One flat ellipsoid per attachment on the liver, hidden until its attachment is cut.
+
+    It starts as a disc of ``radius`` under the vertex's rest position; once its attachment is
+    cut, the world stretches it over the fossa the vertex has left (``SimWorld.expose_bed``).
+    """
     out = []
     for k, vid in enumerate(anatomy.boundary):
         on_surface, normal = anatomy.on_liver(anatomy.points[vid], BED_LIFT)
         out.append(
-            f'<geom name="bed_{k}" type="cylinder" size="{radius:.6g} 0.00005" '
+            f'<geom name="bed_{k}" type="ellipsoid" '
+            f'size="{radius:.6g} {radius:.6g} {BED_HALF_THICKNESS:.6g}" '
             f'pos="{_fmt(on_surface)}" zaxis="{_fmt(normal)}" material="liver_bed" '
             f'group="{HIDDEN_GROUP}" contype="0" conaffinity="0"/>'
         )

@@ -125,6 +125,8 @@ class SimWorld:
             ]
         )
         self.anchors = self.anatomy.anchors.copy()  # world points on the liver
+        #: a cut attachment's liver-bed patch reaches this far around the fossa its vertex left
+        self.bed_radius = float(m.geom_size[self.bed_geoms[0], 1]) if len(self.bed_geoms) else 0.0
         self._mocap = {
             name: int(m.body_mocapid[body(name)])
             for name in ("fbf", "fbf/shaft", "pch", "pch/shaft")
@@ -412,18 +414,55 @@ class SimWorld:
             self.data.eq_active[self.attachment_eq[k]] = 0
         else:
             self.model.tendon_limited[self.attachment_tendon[k]] = 0
-        # The bed shows where the attachment was when it was cut: under its strand, between the
-        # sac's edge and the anchor. At the vertex's rest position instead, it lay up to the
-        # pull's travel away from the edge, which then still lay beside plain liver and looked
-        # attached to perception after every attachment was cut (seed 11).
-        # (A precut attachment, cut before the first step, keeps its patch where it rests.)
-        if record:
-            vertex = self.data.xpos[self.vertex_bodies[self.anatomy.boundary[k]]]
-            self.model.geom_pos[self.bed_geoms[k]] = self.anatomy.on_liver(
-                0.5 * (vertex + self.anchors[k]), BED_LIFT)[0]
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
+        self.expose_bed()
         if record:
             self.cut_events.append(CutEvent(self.time, k, where.copy()))
+
+    def expose_bed(self) -> None:
+        """Lay each cut attachment's liver-bed patch over the fossa its vertex has left.
+
+        The patch is a flat ellipse on the liver from below the vertex's rest position to below
+        where the vertex is now, reaching ``bed_radius`` past each end and to each side: the
+        liver the gallbladder's edge covered there, now bare. (At rest it is the disc of
+        ``bed_radius`` under the vertex that the patch always was.) A real gallbladder is
+        attached over its whole hepatic face, so the liver between the cut line and an edge that
+        the pull has drawn back is raw bed. Until the fourteenth session the patch stayed a disc
+        where the strand had been cut, and the freed edge, drawn back toward the forceps as the
+        hook went on, lay beside plain liver, where perception read it as boundary still to
+        cut: that moving edge was most of a round's boundary RMSE (builtin seed 30's first
+        round: 4.2 mm pooled, 0.5 mm per Scene; docs/status.md). Before that, a patch at the
+        vertex's rest position alone lay up to the pull's travel from the edge (seed 11).
+
+        Called at each cut and before each render (``SimCamera.capture``); it moves geoms that
+        nothing collides with, so it never changes the physics.
+        """
+        m, d = self.model, self.data
+        cut = np.flatnonzero(~self.attached)
+        if len(cut) == 0:
+            return
+        boundary = np.asarray(self.anatomy.boundary)[cut]
+        for k, rest, vertex in zip(cut, self.anatomy.points[boundary],
+                                   d.xpos[self.vertex_bodies[boundary]], strict=True):
+            start = self.anatomy.on_liver(rest, BED_LIFT)[0]
+            end = self.anatomy.on_liver(vertex, BED_LIFT)[0]
+            centre, normal = self.anatomy.on_liver(0.5 * (start + end), BED_LIFT)
+            along = end - start
+            along -= normal * float(along @ normal)
+            length = float(np.linalg.norm(along))
+            if length < 1e-6:  # at rest: a disc, any in-plane axis
+                along = np.cross(normal, [1.0, 0.0, 0.0])
+            x = along / np.linalg.norm(along)
+            rotation = np.column_stack([x, np.cross(normal, x), normal])
+            g = self.bed_geoms[k]
+            m.geom_pos[g] = centre
+            m.geom_quat[g] = _wxyz(rotation)
+            m.geom_size[g, 0] = 0.5 * length + self.bed_radius
+            m.geom_rbound[g] = m.geom_size[g, 0]
+            # The renderer reads the world-frame pose from data; the next step recomputes the
+            # same from the model's.
+            d.geom_xpos[g] = centre
+            d.geom_xmat[g] = rotation.reshape(-1)
 
     def cut_attachment(self, k: int) -> None:
         """Release attachment ``k`` as the hook would, where its strand leaves the sac; for

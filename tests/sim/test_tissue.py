@@ -144,6 +144,50 @@ def test_energised_dwell_cuts_and_exposes_liver_bed(fresh: SimBackend) -> None:
     assert int((labels == LABELS["liver_bed"]).sum()) > bed_before
 
 
+def _label_beside_edge(backend: SimBackend, k: int, labels: np.ndarray) -> int | None:
+    """The label 1 mm outside the sac's edge at attachment ``k``, on the liver toward its
+    anchor; None where that point is outside the image."""
+    w = backend.world
+    vertex = w.vertex_positions()[w.anatomy.boundary[k]]
+    outward = w.anchors[k] - vertex
+    outward[2] = 0.0
+    point = w.anatomy.on_liver(vertex + 0.001 * outward / np.linalg.norm(outward))[0]
+    u, v = backend.camera.project(backend.camera.to_camera(point[None]))[0]
+    if not (0 <= u < labels.shape[1] and 0 <= v < labels.shape[0]):
+        return None
+    return int(labels[int(v), int(u)])
+
+
+def test_a_freed_edge_drawn_back_by_the_pull_lies_beside_liver_bed() -> None:
+    # A gallbladder is attached over its whole hepatic face: where the hook has cut and the
+    # pull drawn the freed edge back, the liver beside that edge is the bed it was dissected
+    # from, and perception must not read the edge as boundary still to cut. Beside an edge
+    # still attached lies plain liver.
+    with create(seed=1) as backend:
+        w = backend.world
+        grasp_at(backend, grasp_target(backend))
+        pull(backend, np.array([0.0, -1.0, 0.0]), 0.008)
+        n = len(w.anatomy.boundary)
+        # The forceps hides the edge's first three attachments from this camera.
+        freed = list(range(3, n // 2 + 2))
+        at_cut = w.vertex_positions()[np.asarray(w.anatomy.boundary)[freed]]
+        for k in freed:
+            w.cut_attachment(k)
+        pull(backend, np.array([0.0, -1.0, 0.0]), 0.004)
+        drawn_back = np.linalg.norm(
+            w.vertex_positions()[np.asarray(w.anatomy.boundary)[freed]] - at_cut, axis=1)
+        assert np.median(drawn_back) > 0.002, "the set-up must draw the freed edge back"
+        labels = backend.camera.capture(depth=False, keypoints=False).labels
+        assert labels is not None
+        beside_freed = [_label_beside_edge(backend, k, labels) for k in freed]
+        seen = [x for x in beside_freed if x in (LABELS["liver"], LABELS["liver_bed"])]
+        assert len(seen) >= 0.8 * len(freed)
+        assert all(x == LABELS["liver_bed"] for x in seen), beside_freed
+        held = range(n // 2 + 3, n)
+        beside_held = [_label_beside_edge(backend, k, labels) for k in held]
+        assert sum(x == LABELS["liver"] for x in beside_held) >= 0.8 * len(held), beside_held
+
+
 def test_the_hook_cuts_an_attachment_where_its_strand_leaves_the_gallbladder(
         fresh: SimBackend) -> None:
     # The strand runs from the vertex at the sac's edge to its anchor on the liver; the hook
