@@ -16,11 +16,13 @@ energy:
 arms:
   psm1:                       # right arm, permanent cautery hook: dissection
     tool: pch
+    bias_frame: tool          # the twin's bias is rigid in the instrument (docs/skills.md)
     limits:
       max_step: 0.5 mm
       max_speed: 20 mm/s
   psm2:                       # left arm, fenestrated bipolar forceps: grasp and pull
     tool: fbf
+    bias_frame: tool
     limits:
       max_step: 0.5 mm
       max_speed: 20 mm/s
