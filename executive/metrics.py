@@ -13,6 +13,11 @@ Per round (a pass of a ``repeat`` node, DESIGN §7):
   back toward the forceps as attachments are cut and goes on being seen beside the liver
   (seed 30's first round: ``rmse_mm`` 4.2, ``scene_rmse_mm`` 0.5, the attached vertices
   themselves still to 0.12 mm; docs/status.md, thirteenth session).
+* ``cut_rmse_mm`` — ``rmse_mm`` over the Scenes that arrived while a skill that requests
+  energy ran (the cut itself, as ``cut_s`` below). The paper records the boundary during "one
+  full boundary dissection"; a pass of the main tree's repeat also tugs the sac to feel for
+  attachments (16 mm: the whole boundary moves), re-tensions and approaches, and one such
+  pass pools 5–9 mm where its cut pools under 1 mm (fourteenth session, docs/status.md).
 * ``distance_mm`` — the PCH's travel during the round (sum of tick-to-tick displacements of its
   estimated true tip).
 * ``duration_s`` — run-clock time of the round.
@@ -126,6 +131,7 @@ class RoundRecord:
     start: float
     end: float | None = None
     boundary_points: list[FloatArray] = field(default_factory=list)
+    cut_boundary_points: list[FloatArray] = field(default_factory=list)  # while cutting
     distance: float = 0.0
     cut_time: float = 0.0
     cut_distance: float = 0.0
@@ -134,10 +140,13 @@ class RoundRecord:
         points = np.concatenate(self.boundary_points) if self.boundary_points else np.zeros((0, 3))
         rmse = spline_rmse(points)
         per_scene = [r for r in map(spline_rmse, self.boundary_points) if r is not None]
+        cut = spline_rmse(np.concatenate(self.cut_boundary_points)
+                          if self.cut_boundary_points else np.zeros((0, 3)))
         return {
             "round": self.index,
             "rmse_mm": None if rmse is None else round(rmse * 1e3, 4),
             "scene_rmse_mm": round(float(np.median(per_scene)) * 1e3, 4) if per_scene else None,
+            "cut_rmse_mm": None if cut is None else round(cut * 1e3, 4),
             "distance_mm": round(self.distance * 1e3, 3),
             "duration_s": None if self.end is None else round(self.end - self.start, 3),
             "cut_s": round(self.cut_time, 3),
@@ -192,13 +201,16 @@ class MetricsCollector:
         scene = self.runtime.scene
         current = self.rounds[-1] if self.rounds and self.rounds[-1].end is None else None
         new_scene = scene is not None and scene.stamp != self._last_scene
+        cutting = self._cutting()
         if new_scene and scene is not None:
             self._last_scene = scene.stamp
             if current is not None and scene.has_boundary:
-                current.boundary_points.append(np.array(scene.boundary_points))
+                points = np.array(scene.boundary_points)
+                current.boundary_points.append(points)
+                if cutting:
+                    current.cut_boundary_points.append(points)
             self._record_tip_errors(scene)
         now = self.runtime.clock.now()
-        cutting = self._cutting()
         if current is not None and cutting and self._last_tick is not None:
             current.cut_time += now - self._last_tick
         self._last_tick = now
@@ -252,6 +264,7 @@ class MetricsCollector:
         rounds = [r.summary() for r in self.rounds]
         rmses = [r["rmse_mm"] for r in rounds if r["rmse_mm"] is not None]
         scene_rmses = [r["scene_rmse_mm"] for r in rounds if r["scene_rmse_mm"] is not None]
+        cut_rmses = [r["cut_rmse_mm"] for r in rounds if r["cut_rmse_mm"] is not None]
         return {
             "outcome": outcome,
             "rounds": len(self.rounds),
@@ -259,6 +272,7 @@ class MetricsCollector:
             "mean_rmse_mm": round(float(np.mean(rmses)), 4) if rmses else None,
             "mean_scene_rmse_mm": (round(float(np.mean(scene_rmses)), 4) if scene_rmses
                                    else None),
+            "mean_cut_rmse_mm": round(float(np.mean(cut_rmses)), 4) if cut_rmses else None,
             "separation_fraction": None if gt is None else round(1.0 - gt.attached_fraction, 4),
             # With ground truth, how many attachments still hold: a run the tree called
             # "succeeded" with any left is a false separation (the CLI says so).

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from executive.metrics import MetricsCollector, RoundRecord, spline_rmse
-from executive.testing import Rig
+from executive.testing import Rig, make_scene
 
 
 def curve(n: int = 200) -> np.ndarray:
@@ -85,6 +85,18 @@ def test_a_boundary_that_moves_during_the_round_is_told_from_a_rough_one() -> No
     assert rough["scene_rmse_mm"] == pytest.approx(rough["rmse_mm"], rel=0.15)
 
 
+def test_the_cut_rmse_pools_only_the_scenes_seen_while_cutting() -> None:
+    # The round's first Scenes see the boundary 3 mm across from where the cut then sees it
+    # (a tug of the sac before the cut, say): the round's pool takes the move, the cut's not.
+    still = [curve() for _ in range(10)]
+    summary = RoundRecord(1, "round", 0.0,
+                          boundary_points=[curve() + [0.0, 0.003, 0.0] for _ in range(10)] + still,
+                          cut_boundary_points=still).summary()
+    assert summary["rmse_mm"] == pytest.approx(1.5, rel=0.05)
+    assert summary["cut_rmse_mm"] < 0.02
+    assert RoundRecord(2, "round", 0.0, boundary_points=still).summary()["cut_rmse_mm"] is None
+
+
 def test_the_cut_is_timed_and_measured_apart_from_the_rest_of_the_round() -> None:
     # The paper's distance and duration are those of the dissection; a pass of a repeat also
     # moves the hook to where the cut starts. Here 4 mm to the start, then a 2 mm cut at
@@ -116,13 +128,19 @@ root:
                                 tolerance: 0.05 mm}}
                     - skill: energize
                       params: {mode: cut, max_on: 5 s}
-""")
+""", scenes=lambda t: make_scene(t, shape="curved",
+                                 # the boundary lies 3 mm across while the hook moves to it
+                                 centre=(0.0, 0.003 if t < 0.5 else 0.0, 0.1)))
     metrics = MetricsCollector(rig.runtime)
     rig.runner.on_tick = lambda _runner: metrics.on_tick()
     rig.start().tick_until(lambda r: r.state.terminal)
     assert rig.energy.stats.total_on > 1.0  # energy flowed during the cut (1 s activations)
-    (round_,) = metrics.summary(rig.state.value, 0)["per_round"]
+    summary = metrics.summary(rig.state.value, 0)
+    (round_,) = summary["per_round"]
     assert round_["distance_mm"] == pytest.approx(6.0, abs=0.3)
     assert round_["cut_distance_mm"] == pytest.approx(2.0, abs=0.2)
     assert round_["cut_s"] == pytest.approx(2.0, abs=0.3)
     assert round_["duration_s"] > round_["cut_s"] + 0.5
+    assert round_["rmse_mm"] > 0.5  # the move before the cut
+    assert round_["cut_rmse_mm"] < 0.05  # the cut saw one boundary
+    assert summary["mean_cut_rmse_mm"] == round_["cut_rmse_mm"]
