@@ -8,6 +8,7 @@ the executive's unit types.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -114,6 +115,12 @@ class CutConfig(_Model):
     burn_cell: Length = 0.0002
     power_cut: float = Field(30.0, gt=0, description="W")
     power_coag: float = Field(30.0, gt=0, description="W")
+    #: where a cut attachment shows liver bed: ``strand`` a disc at the strand's midpoint when
+    #: it was cut; ``fossa`` over all the liver its vertex has left since rest, following the
+    #: freed edge (``SimWorld.expose_bed``; docs/sim.md). ``fossa`` is the more faithful and
+    #: is not the default yet: the shipped segmentation network, trained on discs, finds
+    #: 0.63–0.96 of its bed (docs/status.md, fourteenth session).
+    liver_bed: Literal["strand", "fossa"] = "strand"
 
 
 class EsuConfig(_Model):

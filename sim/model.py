@@ -51,22 +51,26 @@ def _mj_camera_axes(rotation: np.ndarray) -> str:
 BED_LIFT = 0.00005
 
 
-#: Half-thickness of a liver-bed patch (a flat ellipsoid).
+#: Half-thickness of a liver-bed patch.
 BED_HALF_THICKNESS = 0.00005
 
 
-def _bed_patches(anatomy: Anatomy, radius: float) -> str:
-    """One flat ellipsoid per attachment on the liver, hidden until its attachment is cut.
+def _bed_patches(anatomy: Anatomy, radius: float, shape: str) -> str:
+    """One thin patch per attachment on the liver, hidden until its attachment is cut.
 
-    It starts as a disc of ``radius`` under the vertex's rest position; once its attachment is
-    cut, the world stretches it over the fossa the vertex has left (``SimWorld.expose_bed``).
+    ``strand`` (``cut.liver_bed``): a disc of ``radius`` under the vertex's rest position, which
+    the world moves to the strand's midpoint when it is cut. ``fossa``: a flat ellipsoid, the
+    same disc at rest, which the world stretches over the liver the vertex has left
+    (``SimWorld.expose_bed``).
     """
+    geom = ('type="cylinder" size="{r} {t}"' if shape == "strand"
+            else 'type="ellipsoid" size="{r} {r} {t}"')
+    size = geom.format(r=f"{radius:.6g}", t=f"{BED_HALF_THICKNESS:.6g}")
     out = []
     for k, vid in enumerate(anatomy.boundary):
         on_surface, normal = anatomy.on_liver(anatomy.points[vid], BED_LIFT)
         out.append(
-            f'<geom name="bed_{k}" type="ellipsoid" '
-            f'size="{radius:.6g} {radius:.6g} {BED_HALF_THICKNESS:.6g}" '
+            f'<geom name="bed_{k}" {size} '
             f'pos="{_fmt(on_surface)}" zaxis="{_fmt(normal)}" material="liver_bed" '
             f'group="{HIDDEN_GROUP}" contype="0" conaffinity="0"/>'
         )
@@ -131,7 +135,7 @@ def build_xml(anatomy: Anatomy, config: SimConfig) -> str:
     <geom name="liver_collision" type="sphere" size="{anatomy.liver_radius:.7g}"
           pos="0 0 {-anatomy.liver_radius:.7g}" group="{COLLISION_GROUP}" rgba="0 0 0 0"
           friction="{tissue.friction}" contype="1" conaffinity="1"/>
-    {_bed_patches(anatomy, 0.65 * spacing)}
+    {_bed_patches(anatomy, 0.65 * spacing, config.cut.liver_bed)}
     <camera name="ecm_left" pos="{_fmt(anatomy.camera_position)}"
             xyaxes="{_mj_camera_axes(anatomy.camera_rotation)}" fovy="{fovy_deg:.6g}"/>
     <camera name="ecm_right" pos="{_fmt(right_pos)}"

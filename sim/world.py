@@ -414,6 +414,15 @@ class SimWorld:
             self.data.eq_active[self.attachment_eq[k]] = 0
         else:
             self.model.tendon_limited[self.attachment_tendon[k]] = 0
+        if self.config.cut.liver_bed == "strand" and record:
+            # The bed shows where the attachment was when it was cut: under its strand, between
+            # the sac's edge and the anchor. At the vertex's rest position instead, it lay up
+            # to the pull's travel away from the edge, which then still lay beside plain liver
+            # and looked attached to perception after every attachment was cut (seed 11).
+            # (A precut attachment, cut before the first step, keeps its patch where it rests.)
+            vertex = self.data.xpos[self.vertex_bodies[self.anatomy.boundary[k]]]
+            self.model.geom_pos[self.bed_geoms[k]] = self.anatomy.on_liver(
+                0.5 * (vertex + self.anchors[k]), BED_LIFT)[0]
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
         self.expose_bed()
         if record:
@@ -427,19 +436,19 @@ class SimWorld:
         liver the gallbladder's edge covered there, now bare. (At rest it is the disc of
         ``bed_radius`` under the vertex that the patch always was.) A real gallbladder is
         attached over its whole hepatic face, so the liver between the cut line and an edge that
-        the pull has drawn back is raw bed. Until the fourteenth session the patch stayed a disc
-        where the strand had been cut, and the freed edge, drawn back toward the forceps as the
-        hook went on, lay beside plain liver, where perception read it as boundary still to
-        cut: that moving edge was most of a round's boundary RMSE (builtin seed 30's first
-        round: 4.2 mm pooled, 0.5 mm per Scene; docs/status.md). Before that, a patch at the
-        vertex's rest position alone lay up to the pull's travel from the edge (seed 11).
+        the pull has drawn back is raw bed. With ``strand`` the patch stays a disc where the
+        strand was cut, and the freed edge, drawn back toward the forceps as the hook goes on,
+        lies beside plain liver, where perception reads it as boundary still to cut: that
+        moving edge is most of a round's boundary RMSE (builtin seed 30's first round: 4.2 mm
+        pooled, 0.5 mm per Scene; 0.74 mm pooled with ``fossa``; docs/status.md).
 
-        Called at each cut and before each render (``SimCamera.capture``); it moves geoms that
-        nothing collides with, so it never changes the physics.
+        Only with ``cut.liver_bed: fossa`` (with ``strand``, the default, a patch stays the disc
+        placed at its cut). Called at each cut and before each render (``SimCamera.capture``);
+        it moves geoms that nothing collides with, so it never changes the physics.
         """
         m, d = self.model, self.data
         cut = np.flatnonzero(~self.attached)
-        if len(cut) == 0:
+        if len(cut) == 0 or self.config.cut.liver_bed != "fossa":
             return
         boundary = np.asarray(self.anatomy.boundary)[cut]
         for k, rest, vertex in zip(cut, self.anatomy.points[boundary],

@@ -7,7 +7,8 @@ import pytest
 
 from executive.geometry import Pose
 from perception.scene import LABELS
-from sim.backend import SimBackend, create
+from sim.backend import DEFAULT_CONFIG, SimBackend, create
+from sim.config import load_config
 from tests.sim.conftest import DOWN, advance, energise, grasp_at, grasp_target, pull
 
 
@@ -158,12 +159,13 @@ def _label_beside_edge(backend: SimBackend, k: int, labels: np.ndarray) -> int |
     return int(labels[int(v), int(u)])
 
 
-def test_a_freed_edge_drawn_back_by_the_pull_lies_beside_liver_bed() -> None:
-    # A gallbladder is attached over its whole hepatic face: where the hook has cut and the
-    # pull drawn the freed edge back, the liver beside that edge is the bed it was dissected
-    # from, and perception must not read the edge as boundary still to cut. Beside an edge
-    # still attached lies plain liver.
-    with create(seed=1) as backend:
+def _freed_edge_labels(liver_bed: str) -> tuple[list[int | None], list[int | None]]:
+    """Grasp, pull 8 mm, cut a stretch of attachments, pull 4 mm more: the labels beside the
+    freed stretch's edge and beside the attached edge after it."""
+    config = load_config(DEFAULT_CONFIG)
+    config = config.model_copy(update={"cut": config.cut.model_copy(
+        update={"liver_bed": liver_bed})})
+    with create(config, seed=1) as backend:
         w = backend.world
         grasp_at(backend, grasp_target(backend))
         pull(backend, np.array([0.0, -1.0, 0.0]), 0.008)
@@ -179,13 +181,28 @@ def test_a_freed_edge_drawn_back_by_the_pull_lies_beside_liver_bed() -> None:
         assert np.median(drawn_back) > 0.002, "the set-up must draw the freed edge back"
         labels = backend.camera.capture(depth=False, keypoints=False).labels
         assert labels is not None
-        beside_freed = [_label_beside_edge(backend, k, labels) for k in freed]
-        seen = [x for x in beside_freed if x in (LABELS["liver"], LABELS["liver_bed"])]
-        assert len(seen) >= 0.8 * len(freed)
-        assert all(x == LABELS["liver_bed"] for x in seen), beside_freed
-        held = range(n // 2 + 3, n)
-        beside_held = [_label_beside_edge(backend, k, labels) for k in held]
-        assert sum(x == LABELS["liver"] for x in beside_held) >= 0.8 * len(held), beside_held
+        return ([_label_beside_edge(backend, k, labels) for k in freed],
+                [_label_beside_edge(backend, k, labels) for k in range(n // 2 + 3, n)])
+
+
+def test_with_the_fossa_bed_a_freed_edge_drawn_back_by_the_pull_lies_beside_liver_bed() -> None:
+    # A gallbladder is attached over its whole hepatic face: where the hook has cut and the
+    # pull drawn the freed edge back, the liver beside that edge is the bed it was dissected
+    # from, and perception must not read the edge as boundary still to cut. Beside an edge
+    # still attached lies plain liver.
+    beside_freed, beside_held = _freed_edge_labels("fossa")
+    seen = [x for x in beside_freed if x in (LABELS["liver"], LABELS["liver_bed"])]
+    assert len(seen) >= 0.8 * len(beside_freed)
+    assert all(x == LABELS["liver_bed"] for x in seen), beside_freed
+    assert sum(x == LABELS["liver"] for x in beside_held) >= 0.8 * len(beside_held), beside_held
+
+
+def test_with_the_strand_bed_a_freed_edge_drawn_back_lies_beside_plain_liver_somewhere() -> None:
+    # The default model's known flaw (docs/sim.md): the disc stays where the strand was cut,
+    # and the edge drawn back past it lies beside plain liver, which perception reads as
+    # boundary. When the default changes, this test says what changed.
+    beside_freed, _ = _freed_edge_labels("strand")
+    assert LABELS["liver"] in beside_freed, beside_freed
 
 
 def test_the_hook_cuts_an_attachment_where_its_strand_leaves_the_gallbladder(
