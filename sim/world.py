@@ -126,7 +126,7 @@ class SimWorld:
         )
         self.anchors = self.anatomy.anchors.copy()  # world points on the liver
         #: a cut attachment's liver-bed patch reaches this far around the fossa its vertex left
-        self.bed_radius = float(m.geom_size[self.bed_geoms[0], 1]) if len(self.bed_geoms) else 0.0
+        self.bed_radius = float(m.geom_size[self.bed_geoms[0], 0]) if len(self.bed_geoms) else 0.0
         self._mocap = {
             name: int(m.body_mocapid[body(name)])
             for name in ("fbf", "fbf/shaft", "pch", "pch/shaft")
@@ -440,7 +440,7 @@ class SimWorld:
         strand was cut, and the freed edge, drawn back toward the forceps as the hook goes on,
         lies beside plain liver, where perception reads it as boundary still to cut: that
         moving edge is most of a round's boundary RMSE (builtin seed 30's first round: 4.2 mm
-        pooled, 0.5 mm per Scene; 0.74 mm pooled with ``fossa``; docs/status.md).
+        pooled, 0.5 mm per Scene; docs/sim.md and docs/status.md say what ``fossa`` did).
 
         Only with ``cut.liver_bed: fossa`` (with ``strand``, the default, a patch stays the disc
         placed at its cut). Called at each cut and before each render (``SimCamera.capture``);
