@@ -16,8 +16,9 @@ Per round (a pass of a ``repeat`` node, DESIGN §7):
 * ``cut_rmse_mm`` — ``rmse_mm`` over the Scenes that arrived while a skill that requests
   energy ran (the cut itself, as ``cut_s`` below). The paper records the boundary during "one
   full boundary dissection"; a pass of the main tree's repeat also tugs the sac to feel for
-  attachments (16 mm: the whole boundary moves), re-tensions and approaches, and one such
-  pass pools 5–9 mm where its cut pools under 1 mm (fourteenth session, docs/status.md).
+  attachments (16 mm: the whole boundary moves), re-tensions and approaches: ``make run``'s
+  seed 30 pools 5.5 mm over its feel's pass, which cuts nothing, and 1.0–3.3 mm over its cuts
+  (fourteenth session, docs/status.md).
 * ``distance_mm`` — the PCH's travel during the round (sum of tick-to-tick displacements of its
   estimated true tip).
 * ``duration_s`` — run-clock time of the round.
