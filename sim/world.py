@@ -424,7 +424,6 @@ class SimWorld:
             self.model.geom_pos[self.bed_geoms[k]] = self.anatomy.on_liver(
                 0.5 * (vertex + self.anchors[k]), BED_LIFT)[0]
         self.model.geom_group[self.bed_geoms[k]] = VISIBLE_GROUP
-        self.expose_bed()
         if record:
             self.cut_events.append(CutEvent(self.time, k, where.copy()))
 
@@ -443,13 +442,13 @@ class SimWorld:
         pooled, 0.5 mm per Scene; docs/sim.md and docs/status.md say what ``fossa`` did).
 
         Only with ``cut.liver_bed: fossa`` (with ``strand``, the default, a patch stays the disc
-        placed at its cut). Called at each cut and before each render (``SimCamera.capture``);
-        it moves geoms that nothing collides with, so it never changes the physics.
+        placed at its cut). Called before each render (``SimCamera.capture``, the twin's only
+        renderer); it moves geoms that nothing collides with, so it never changes the physics.
         """
+        if self.config.cut.liver_bed != "fossa":
+            return
         m, d = self.model, self.data
         cut = np.flatnonzero(~self.attached)
-        if len(cut) == 0 or self.config.cut.liver_bed != "fossa":
-            return
         boundary = np.asarray(self.anatomy.boundary)[cut]
         for k, rest, vertex in zip(cut, self.anatomy.points[boundary],
                                    d.xpos[self.vertex_bodies[boundary]], strict=True):
