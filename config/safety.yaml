@@ -64,10 +64,13 @@ pull:                                     # §8.6
 energy_interlock:                         # §8.7 (the rest of §8.7 has no number)
   tip_to_boundary: 2 mm
   hook_to_forceps: 5 mm
+  deadman_required: false                 # run config safety.deadman.required; true gates energy on it
+  deadman_timeout: 1 s                    # a press not refreshed this long is a release (<= 2 s)
   enforced_by:
     - executive/energy.py EnergyController (every interlock, every request and tick)
     - skills/conditions.py TipNearBoundary, HookClearOfForceps (tip_near_boundary, hook_clear_of_forceps, conditions of the energy guard)
     - executive/runner.py Runner.setup (interlocks supervisor_running, inside_energy_guard)
+    - executive/deadman.py Deadman.interlock (interlock deadman_held, installed by Session.create when required)
 
 energy_on_time:                           # §8.8
   max_continuous: 1 s

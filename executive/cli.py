@@ -200,7 +200,8 @@ def _run_supervised(
         print(f"surgex: {message}", file=sys.stderr, flush=True)
 
     dispatcher = CommandDispatcher(session.supervisor, events=session.recorder,
-                                   reply=answer if feed is None else feed.say)
+                                   reply=answer if feed is None else feed.say,
+                                   deadman=session.runtime.deadman)
     reader = None
     if args.commands is not None:
         reader = OperatorInput(dispatcher, args.commands,

@@ -4,8 +4,9 @@ What the surgeon sees: the run's state, the tree with every node's status, the c
 the boundary deviation of the newest Scene, the energy (on or off, holder, mode, on-times,
 inhibit), every guard's last evaluation (holding, or tripped and why), the confirmations waiting
 for a go-ahead, and the latest audit events. Keys: space (or ``p``) pauses or resumes, ``a``,
-Esc or Ctrl+C aborts, ``c`` confirms the oldest pending confirmation, ``r`` resets, ``q``
-quits once the run has ended.
+Esc or Ctrl+C aborts, ``c`` confirms the oldest pending confirmation, ``r`` resets, ``d`` held
+down holds the dead-man switch (executive.deadman; the energy panel shows it), ``q`` quits once
+the run has ended.
 
 Threads, and why the UI cannot change how a run behaves:
 
@@ -48,6 +49,7 @@ from textual.containers import Horizontal, Vertical
 from textual.timer import Timer
 from textual.widgets import Footer, Static
 
+from executive.deadman import DEADMAN_INTERLOCK
 from executive.nodes import (
     ConditionLeaf,
     Guard,
@@ -64,6 +66,7 @@ from executive.runner import Runner
 from executive.supervisor import CommandSource, RunState
 
 if TYPE_CHECKING:
+    from executive.runtime import Runtime
     from executive.session import Session
 
 # ---------------------------------------------------------------------------------- the feed
@@ -157,6 +160,9 @@ class EnergyView:
     total_on_s: float
     activations: int
     inhibited: str | None
+    #: the dead-man switch: "held", "released", "not refreshed" or None (no switch in the run)
+    deadman: str | None = None
+    deadman_required: bool = False
 
 
 @dataclass(frozen=True)
@@ -293,6 +299,8 @@ class RunMonitor:
                 total_on_s=stats.total_on,
                 activations=stats.activations,
                 inhibited=energy.inhibited,
+                deadman=_deadman_word(self.runtime),
+                deadman_required=DEADMAN_INTERLOCK in energy.interlock_names,
             ),
             confirmations=tuple(
                 ConfirmationView(c.ident, c.node, c.message)
@@ -373,9 +381,23 @@ def render_energy(s: RunSnapshot) -> Text:
         text.append("\n")
     text.append(f"round {e.round_on_s:.2f} s   total {e.total_on_s:.2f} s   "
                 f"activations {e.activations}\n")
+    if e.deadman is not None:
+        style = "green" if e.deadman == "held" else ("bold red" if e.deadman_required else "dim")
+        text.append("deadman ")
+        text.append(e.deadman, style)
+        text.append(" (required for energy)\n" if e.deadman_required else " (not required)\n")
     if e.inhibited:
         text.append(f"inhibited: {e.inhibited}", "yellow")
     return text
+
+
+def _deadman_word(runtime: Runtime) -> str | None:
+    if runtime.deadman is None:
+        return None
+    state = runtime.deadman.state()
+    if state.held:
+        return "held"
+    return "not refreshed" if state.pressed else "released"
 
 
 def render_scene(s: RunSnapshot) -> Text:
@@ -450,6 +472,8 @@ class SupervisionConsole(App[RunState]):
         Binding("ctrl+c", "abort", "abort", show=False, priority=True),
         Binding("c", "confirm", "confirm", priority=True),
         Binding("r", "reset", "reset", priority=True),
+        # Held: the terminal's auto-repeat refreshes it (executive.deadman).
+        Binding("d", "deadman", "deadman (hold)", priority=True),
         Binding("q", "quit_console", "quit", priority=True),
     ]
 
@@ -583,6 +607,13 @@ class SupervisionConsole(App[RunState]):
 
     def action_reset(self) -> None:
         self._send(Command.RESET)
+
+    def action_deadman(self) -> None:
+        # Not through _send: a held key repeats 30 times a second, and a redraw per repeat
+        # would load the UI thread for nothing; the panel redraws on its own timer.
+        result = self.dispatcher.dispatch(ParsedCommand(Command.DEADMAN), CommandSource.CONSOLE)
+        if result is not None and not result.accepted:
+            self.message = f"deadman: refused, {result.reason}"
 
     def action_quit_console(self) -> None:
         if self.run_in_progress:

@@ -39,6 +39,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from executive.conditions import ConditionResult
+from executive.deadman import DeadmanSettings
 from executive.devices.interfaces import OperatingState
 from executive.runtime import Runtime
 from executive.tree.units import Duration, Length
@@ -82,7 +83,8 @@ class ArmHealthSettings(_Strict):
 
 
 class SafetySettings(_Strict):
-    """The run config's ``safety:`` section: the default runner monitors."""
+    """The run config's ``safety:`` section: the default runner monitors, and whether energy
+    needs the operator's dead-man switch held."""
 
     monitors: bool = Field(
         default=True,
@@ -90,6 +92,10 @@ class SafetySettings(_Strict):
         "in tests that need an arm fault to reach the tree's own guards")
     vision_kinematics: VisionKinematicsSettings = Field(default_factory=VisionKinematicsSettings)
     arm_health: ArmHealthSettings = Field(default_factory=ArmHealthSettings)
+    deadman: DeadmanSettings = Field(
+        default_factory=DeadmanSettings,
+        description="the operator's dead-man switch as an energy interlock (DESIGN §8.7; "
+        "executive.deadman)")
 
 
 def _mm(value: float) -> float:

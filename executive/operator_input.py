@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+from executive.deadman import Deadman
 from executive.events import EventSink, NullSink
 from executive.recorder import RecorderClosedError
 from executive.supervisor import CommandResult, CommandSource, RunState, Supervisor
@@ -81,6 +82,7 @@ class Command(str, enum.Enum):
     CONFIRM = "confirm"
     RESET = "reset"
     TOGGLE = "toggle"  # pause when running, resume when paused: the space bar
+    DEADMAN = "deadman"  # press or refresh the dead-man switch; "deadman off" lets go
 
 
 #: The console's keys as letters on a line.
@@ -89,11 +91,13 @@ KEY_LETTERS: dict[str, Command] = {
     "c": Command.CONFIRM,
     "r": Command.RESET,
     "p": Command.TOGGLE,
+    "d": Command.DEADMAN,
 }
 
 HELP = (
-    "commands: start, pause, resume, abort [REASON], confirm [ID], reset, toggle; "
-    "keys: a abort, c confirm, r reset, p or space pause/resume"
+    "commands: start, pause, resume, abort [REASON], confirm [ID], reset, toggle, "
+    "deadman [on|off]; keys: a abort, c confirm, r reset, p or space pause/resume, "
+    "d deadman (held: repeated)"
 )
 
 
@@ -108,6 +112,8 @@ class ParsedCommand:
     command: Command
     ident: int | None = None
     reason: str = ""
+    #: ``deadman off``: let go of the dead-man switch (``deadman`` and ``deadman on`` press it)
+    release: bool = False
 
 
 def parse_command(line: str) -> ParsedCommand | None:
@@ -139,6 +145,10 @@ def parse_command(line: str) -> ParsedCommand | None:
         if not rest.isdigit():
             raise UnknownCommand(f"confirm takes a confirmation id (a number), got {rest!r}")
         return ParsedCommand(command, ident=int(rest))
+    if command is Command.DEADMAN and rest:
+        if rest.lower() not in ("on", "off"):
+            raise UnknownCommand(f"deadman takes on or off, got {rest!r}")
+        return ParsedCommand(command, release=rest.lower() == "off")
     if rest:
         raise UnknownCommand(f"{command.value} takes no argument, got {rest!r}; {HELP}")
     return ParsedCommand(command)
@@ -151,6 +161,8 @@ class CommandDispatcher:
         supervisor: the run's supervisor.
         events: the audit log, for rejected lines (commands are logged by the supervisor).
         reply: receives one human-readable answer per command or rejected line.
+        deadman: the run's dead-man switch (``deadman`` and the ``d`` key); None: those are
+            refused.
 
     Thread-safe: keys (the UI thread) and readers (their own threads) dispatch concurrently;
     nothing here holds a lock while the supervisor makes the hardware safe.
@@ -162,8 +174,10 @@ class CommandDispatcher:
         *,
         events: EventSink | None = None,
         reply: Callable[[str], None] | None = None,
+        deadman: Deadman | None = None,
     ) -> None:
         self.supervisor = supervisor
+        self.deadman = deadman
         self._events: EventSink = events or NullSink()
         self._reply = reply or (lambda message: None)
         self._ended: str | None = None
@@ -194,6 +208,8 @@ class CommandDispatcher:
             return None
         name = parsed.command.value
         supervisor = self.supervisor
+        if parsed.command is Command.DEADMAN:
+            return self._deadman(parsed, source)
         try:
             if parsed.command is Command.ABORT:
                 result = supervisor.abort(source, parsed.reason or "operator abort")
@@ -222,6 +238,30 @@ class CommandDispatcher:
         else:
             self._reply(f"{name}: refused, {result.reason}")
         return result
+
+    def _deadman(self, parsed: ParsedCommand, source: CommandSource) -> CommandResult | None:
+        """Press, refresh or release the switch. Not a supervisor command: holding it is
+        supervision, not an intervention, and it changes no run state. A held key repeats
+        30 times a second, so only changes are answered."""
+        state = self.supervisor.state
+        if self.deadman is None:
+            why = "this run has no dead-man switch"
+            self._reply(f"deadman: refused, {why}")
+            return CommandResult(False, state, why)
+        try:
+            before = self.deadman.state().held
+            if parsed.release:
+                self.deadman.release(source.value)
+            else:
+                self.deadman.press(source.value)
+        except RecorderClosedError:
+            self.close()
+            self._reply("deadman: not sent, the run has ended")
+            return None
+        held = self.deadman.state().held
+        if held != before or parsed.release:
+            self._reply(f"deadman: {'held' if held else 'released'}")
+        return CommandResult(True, state)
 
     def _reject(self, line: str, source: CommandSource, why: str) -> None:
         self._reply(why)

@@ -39,6 +39,7 @@ from perception.scene import BoundaryPriorSink, Scene, SceneSource
 if TYPE_CHECKING:
     import py_trees
 
+    from executive.deadman import Deadman
     from executive.energy import EnergyController
     from executive.motion import ArmDriver
     from executive.visual import VisualCorrection
@@ -66,6 +67,8 @@ class Runtime:
     extras: dict[str, Any] = field(default_factory=dict)
     #: Per arm, the vision-based correction of its kinematic bias (executive.visual).
     visual: dict[str, VisualCorrection] = field(default_factory=dict)
+    #: The operator's dead-man switch (executive.deadman); gates energy only when required.
+    deadman: Deadman | None = None
 
     def __post_init__(self) -> None:
         self._nodes: dict[str, py_trees.behaviour.Behaviour] = {}

@@ -26,6 +26,7 @@ from executive.backend import Backend, create_backend
 from executive.blackboard import Blackboard
 from executive.builder import BuiltTree, build_tree
 from executive.config import ArmConfig, RunConfig
+from executive.deadman import DEADMAN_INTERLOCK, Deadman
 from executive.energy import EnergyController
 from executive.metrics import GroundTruthSource, MetricsCollector
 from executive.monitors import default_monitors
@@ -155,6 +156,12 @@ class Session:
             for name, arm_config in config.arms.items()
         }
         runtime.arms = drivers
+        # The switch exists in every run (the console shows it, its presses are logged); it
+        # gates energy only when the config requires it (DESIGN §8.7).
+        dm = config.safety.deadman
+        runtime.deadman = Deadman(clock.now, dm.timeout, recorder)
+        if dm.required:
+            energy.add_interlock(DEADMAN_INTERLOCK, runtime.deadman.interlock)
         runtime.visual = {
             name: VisualCorrection(
                 drivers[name],
@@ -200,6 +207,7 @@ class Session:
             backend=config.backend.type,
             autonomy=supervisor.autonomy.value,
             monitors=[name for name, _ in installed],
+            deadman_required=config.safety.deadman.required,
             versions=_versions(),
             argv=sys.argv,
         )

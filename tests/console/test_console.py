@@ -18,6 +18,7 @@ from textual.pilot import Pilot
 
 from executive.config import load_run_config
 from executive.console import EventFeed, RunMonitor, SupervisionConsole
+from executive.deadman import DEADMAN_INTERLOCK, Deadman
 from executive.operator_input import CommandDispatcher
 from executive.recorder import read_events
 from executive.session import Session
@@ -236,3 +237,32 @@ def test_a_whole_run_in_the_console_thread_confirmed_then_aborted_by_keys(
                 if e["event"] == "operator.command" and e["source"] == "console"]
     assert operator == [("confirm", "console", True), ("confirm", "console", True),
                         ("abort", "console", True)]
+
+
+def test_holding_d_holds_the_required_deadman_and_the_energy_panel_shows_it() -> None:
+    rig = energised_rig()
+    deadman = Deadman(rig.clock.now, timeout=0.5, events=rig.events)
+    rig.runtime.deadman = deadman
+    feed = EventFeed()
+    dispatcher = CommandDispatcher(rig.supervisor, events=rig.events, reply=feed.say,
+                                   deadman=deadman)
+    app = SupervisionConsole(RunMonitor(rig.runner), dispatcher, feed)
+
+    async def scenario(pilot: Pilot[RunState], app: SupervisionConsole) -> None:
+        app.refresh_view()
+        assert "deadman released (not required)" in app.panels["energy"]
+        rig.energy.add_interlock(DEADMAN_INTERLOCK, deadman.interlock)  # now required
+        for _ in range(3):  # a held key: the press and its repeats, a tick apart
+            await pilot.press("d")
+            rig.tick()
+            assert rig.energy_unit.is_on
+        app.refresh_view()
+        assert "deadman held (required for energy)" in app.panels["energy"]
+        rig.clock.advance(0.6)  # the key let go: no more repeats
+        rig.tick()
+        assert not rig.energy_unit.is_on
+        app.refresh_view()
+        assert "deadman not refreshed (required for energy)" in app.panels["energy"]
+
+    drive(app, scenario)
+    assert [e["source"] for e in rig.events.named("deadman.press")] == ["console"]

@@ -78,8 +78,12 @@ def run_twin(
     before: Callable[[SimRunBackend], None] | None = None,
     on_tick: Callable[[Runner, SimRunBackend], None] | None = None,
     seed: int = 0,
+    safety: Mapping[str, Any] | None = None,
+    prepare: Callable[[Session], None] | None = None,
 ) -> TwinRun:
-    """``tree`` in the twin under ``config/run.yaml`` (autonomy full), to its end."""
+    """``tree`` in the twin under ``config/run.yaml`` (autonomy full), to its end;
+    ``safety`` replaces keys of its ``safety:`` section, ``prepare`` sees the session before
+    its first tick."""
     base = load_run_config(ROOT / "config" / "run.yaml")
     backend_options = {**base.backend.options, "config": str(sim_config),
                        "perception": "oracle", **dict(options or {})}
@@ -87,6 +91,7 @@ def run_twin(
         **base.model_dump(),
         "backend": BackendConfig(type="sim", options=backend_options).model_dump(),
         "autonomy": Autonomy.FULL.value, "auto_confirm": True, "max_duration": max_duration,
+        "safety": {**base.safety.model_dump(), **dict(safety or {})},
     })
     backend = create(backend_options, seed)
     if before is not None:
@@ -132,6 +137,8 @@ def run_twin(
             on_tick(runner, backend)
 
         session.runner.on_tick = tick_hook
+    if prepare is not None:
+        prepare(session)
     session.run()
     return TwinRun(session, backend, read_events(out).events, **result_fields)
 

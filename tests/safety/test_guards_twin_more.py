@@ -1,4 +1,4 @@
-"""DESIGN §8.1-8.4, §8.7, §8.8, §8.10 and §8.12, each broken in the twin.
+"""DESIGN §8.1-8.4, §8.7 (the deadman included), §8.8, §8.10 and §8.12, each broken in the twin.
 
 The companion of ``test_guards_twin.py`` (whose harness this reuses): each test runs a short
 tree on the MuJoCo twin (backend ``sim``, ``config/run.yaml``'s limits, oracle perception),
@@ -24,6 +24,7 @@ from executive.config import RunConfig
 from executive.devices.interfaces import OperatingState
 from executive.geometry import Pose
 from executive.runner import Runner
+from executive.session import Session
 from sim.executive_backend import SimRunBackend, create
 from tests.safety import test_guards_twin as guards_twin
 from tests.safety.test_guards_twin import (
@@ -324,6 +325,115 @@ def test_the_hook_lifting_more_than_2_mm_off_the_boundary_switches_energy_off(
     assert_safe_reaction(run, trip, "failed")
     (interval,) = host_intervals(run)
     assert interval.end == pytest.approx(trip["t"])
+
+
+def _press_before_the_start(session: Session) -> None:
+    assert session.runtime.deadman is not None
+    session.runtime.deadman.press("pedal")
+
+
+def _deadman_hook(*, refresh_until: float, release_at: float | None
+                  ) -> Callable[[Runner, SimRunBackend], None]:
+    """An ``on_tick`` hook: the operator, who pressed the deadman before the start, holds it
+    (a press every tick, as a held key or a pedal bridge repeats it) until ``refresh_until``,
+    then lets go at ``release_at`` (None: just stops refreshing, as a dead input path does)."""
+    released: list[bool] = []
+
+    def hook(runner: Runner, backend: SimRunBackend) -> None:
+        deadman = runner.runtime.deadman
+        assert deadman is not None
+        now = runner.runtime.clock.now()
+        if now < refresh_until - 1e-9:
+            deadman.press("pedal")
+        elif release_at is not None and now >= release_at - 1e-9 and not released:
+            released.append(True)
+            deadman.release("pedal")
+            runner.runtime.events.event("test.inject", at=release_at)
+
+    return hook
+
+
+def _assert_deadman_cut(run: TwinRun, why: str) -> Event:
+    """Energy went off on the deadman, nothing came on again, the round failed, arms held."""
+    (off,) = run.named("energy.off")
+    assert off["cause"] == "interlock", off
+    assert off["failed"] == ["deadman_held"], off
+    values = off["values"]["deadman_held"]
+    assert values["why"].startswith(why), values
+    assert run.outcome == "failed", run.session.supervisor.reason
+    assert [e for e in run.events if e["event"] == "energy.on" and e["seq"] > off["seq"]] == []
+    (interval,) = host_intervals(run)
+    assert interval.end == pytest.approx(off["t"])
+    assert not run.delivering
+    assert run.open_activations == 0
+    assert "deadman_held" in node_failure(run, "zap")["detail"]
+    for name in ("psm1", "psm2"):
+        assert run.hold_error[name] < 1e-9, (name, run.hold_error)
+        assert run.drift[name] < 1e-6, (name, run.drift)
+    return off
+
+
+def test_letting_go_of_the_required_deadman_switches_energy_off(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The operator holds the deadman for the first 0.5 s of a 1 s pulse, then lets go.
+    body = energy_guard([], with_timeout(energize("1 s"), "2 s"))
+    run = run_twin(tmp_path, monkeypatch, tree(body), max_duration=2.0,
+                   safety={"deadman": {"required": True}}, prepare=_press_before_the_start,
+                   on_tick=_deadman_hook(refresh_until=0.5, release_at=0.5))
+    (start,) = run.named("run.start")
+    assert start["deadman_required"] is True
+    (inject,) = run.named("test.inject")
+    assert run.named("energy.on")[0]["t"] < inject["t"]
+    off = _assert_deadman_cut(run, "released")
+    assert off["tick"] == inject["tick"] + 1  # the next tick's check
+    (release,) = run.named("deadman.release")
+    assert release["source"] == "pedal"
+
+
+def test_a_deadman_press_that_stops_being_refreshed_switches_energy_off(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # One press before the start and nothing after (the pedal bridge died): with a 400 ms
+    # timeout the energy goes off in the first tick that sees the press older than that.
+    body = energy_guard([], with_timeout(energize("1 s"), "2 s"))
+    run = run_twin(tmp_path, monkeypatch, tree(body), max_duration=2.0,
+                   safety={"deadman": {"required": True, "timeout": "400 ms"}},
+                   prepare=_press_before_the_start,
+                   on_tick=_deadman_hook(refresh_until=0.0, release_at=None))
+    (press,) = run.named("deadman.press")
+    off = _assert_deadman_cut(run, "not refreshed")
+    age = off["values"]["deadman_held"]["age_s"]
+    assert 0.4 < age <= 0.4 + 0.1 + 1e-6  # within one 100 ms tick of the timeout
+    assert off["t"] - press["t"] == pytest.approx(age)
+    assert run.named("deadman.release") == []
+
+
+def test_the_deadman_gates_nothing_unless_required(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # config/run.yaml leaves it not required (unattended twin runs): nobody presses, and the
+    # pulse runs to its 1 s end.
+    body = energy_guard([], with_timeout(energize("1 s"), "2 s"))
+    run = run_twin(tmp_path, monkeypatch, tree(body), max_duration=1.5)
+    (start,) = run.named("run.start")
+    assert start["deadman_required"] is False
+    assert run.session.runtime.deadman is not None
+    assert "deadman_held" not in run.session.runtime.energy.interlock_names
+    first = host_intervals(run)[0]
+    assert first.end - first.start == pytest.approx(1.0)
+
+
+def test_a_required_deadman_nobody_pressed_refuses_the_first_energy(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    body = energy_guard([], with_timeout(energize("1 s"), "2 s"))
+    run = run_twin(tmp_path, monkeypatch, tree(body), max_duration=1.0,
+                   safety={"deadman": {"required": True}})
+    assert run.outcome == "failed", run.session.supervisor.reason
+    assert run.named("energy.on") == []
+    (refused,) = run.named("energy.refused")
+    assert refused["failed"] == ["deadman_held"]
+    assert refused["values"]["deadman_held"]["why"] == "never pressed"
+    assert "interlocks failed: deadman_held" in node_failure(run, "zap")["detail"]
+    assert host_intervals(run) == []
+    assert run.hold_error["psm1"] < 1e-9
 
 
 # ---------------------------------------------------------------- §8.10 single energy source

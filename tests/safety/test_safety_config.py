@@ -20,6 +20,7 @@ from pydantic import ValidationError
 
 from executive.conditions import ArmReadyParams, KinematicsFreshParams, SceneFreshParams
 from executive.config import RunConfig, load_run_config
+from executive.deadman import DeadmanSettings
 from executive.devices.esu_serial import FIRMWARE_LINK_TIMEOUT, MAX_ON_MS, EsuSerialConfig
 from executive.energy import EnergyLimits
 from executive.monitors import ArmHealthSettings, VisionKinematicsSettings
@@ -47,7 +48,8 @@ SECTIONS: dict[str, set[str]] = {
     "workspace": {"min_xyz", "max_xyz"},
     "target_sanity": {"max_target_distance", "max_direction_angle", "round_end_distance"},
     "pull": {"max_deviation", "step", "max_step_bound", "max_total", "max_total_bound"},
-    "energy_interlock": {"tip_to_boundary", "hook_to_forceps"},
+    "energy_interlock": {"tip_to_boundary", "hook_to_forceps", "deadman_required",
+                         "deadman_timeout"},
     "energy_on_time": {"max_continuous", "min_off_gap", "max_per_round", "max_total",
                        "firmware_max_on", "firmware_min_gap"},
     "keep_alive": {"host_period", "serial_refresh", "serial_host_timeout", "firmware_timeout"},
@@ -196,6 +198,14 @@ def test_energy_interlock_distances() -> None:
                  q("energy_interlock", "tip_to_boundary", "length"))
     assert close(HookClearOfForcepsParams(hook_arm="psm1", forceps_arm="psm2").min_distance,
                  q("energy_interlock", "hook_to_forceps", "length"))
+
+
+def test_deadman_defaults_agree_with_the_code_and_the_run_config() -> None:
+    settings = DeadmanSettings()
+    assert settings.required is SAFETY["energy_interlock"]["deadman_required"]
+    assert close(settings.timeout, q("energy_interlock", "deadman_timeout", "duration"))
+    assert RUN.safety.deadman == settings
+    assert RunConfig().safety.deadman == settings
 
 
 def test_energy_on_time_agrees_with_the_run_config_and_the_code() -> None:
