@@ -1,8 +1,9 @@
-"""What the audit log must add so that the interlock invariant is proven, not inferred.
+"""What the audit log carries so that the interlock invariant is proven, not inferred.
 
-Each test fails until the executive logs the field; they are strict xfails so that ``make
-test`` stays green meanwhile and turns red the moment the field lands (remove the marker then:
-``executive.invariants`` already uses each field when it is there).
+These began as strict xfails, one per field the executive did not log yet; every field has
+landed and the markers are gone. They now keep the fields there: a grant without its interlock
+verdicts, or a record without its tick, fails here before ``executive.invariants`` has to fall
+back on inference.
 """
 
 from __future__ import annotations
