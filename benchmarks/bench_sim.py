@@ -47,8 +47,30 @@ def _busy_scene(config: SimConfig) -> tuple[object, float]:
     return backend, backend.clock.now()
 
 
-def physics_rtf(config: SimConfig, sim_seconds: float) -> float:
+class _StepTimer:
+    """Times MuJoCo's own ``mj_step`` inside the twin's control loop (the rest is Python)."""
+
+    def __init__(self) -> None:
+        import mujoco
+
+        self.seconds = 0.0
+        self._mujoco = mujoco
+        self._real = mujoco.mj_step
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._mujoco, name)
+
+    def mj_step(self, model: object, data: object, nstep: int = 1) -> None:
+        start = time.perf_counter()
+        self._real(model, data, nstep)
+        self.seconds += time.perf_counter() - start
+
+
+def physics_rtf(config: SimConfig, sim_seconds: float, timer: _StepTimer | None = None
+                ) -> float:
     backend, t0 = _busy_scene(config)
+    if timer is not None:
+        timer.seconds = 0.0
     arm = backend.arms["psm2"]  # type: ignore[attr-defined]
     hook = backend.arms["psm1"]  # type: ignore[attr-defined]
     start, hook_start = arm.measured_cp().value, hook.measured_cp().value
@@ -113,6 +135,23 @@ def main() -> None:
         f"physics, full scene (grasp + pull + moving hook, 100 Hz ticks): "
         f"{rtf:.1f}x real time (goal >= 5x); control every physics step: {rtf_naive:.1f}x; "
         f"ratio {rtf / rtf_naive:.2f}"
+    )
+    # Where the shipped loop's time goes: MuJoCo's step alone bounds the factor from above.
+    import sim.world
+
+    timer = _StepTimer()
+    real_module = getattr(sim.world, "mujoco")  # noqa: B009  (patched, then restored)
+    setattr(sim.world, "mujoco", timer)  # noqa: B010
+    try:
+        timed = physics_rtf(shipped, 3.0, timer)
+    finally:
+        setattr(sim.world, "mujoco", real_module)  # noqa: B010
+    wall = 3.0 / timed
+    print(
+        f"  of its wall time, mj_step {100 * timer.seconds / wall:.0f} % "
+        f"({1e6 * timer.seconds / (3.0 / shipped.physics.timestep):.0f} us per "
+        f"{1e3 * shipped.physics.timestep:.0f} ms step: MuJoCo alone would run "
+        f"{3.0 / timer.seconds:.1f}x), the twin's Python control the rest"
     )
     rgb = render_rate(30, depth=False, labels=False, keypoints=False)
     stereo = render_rate(30, depth=True, labels=False, keypoints=True)
