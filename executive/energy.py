@@ -17,7 +17,8 @@ The energy goes off the moment any of these stops holding:
 
 * :meth:`EnergyController.request` refuses and switches off when the holder's own request fails;
 * :meth:`EnergyController.check` (the safety monitor, before every tick) re-evaluates the
-  interlocks and limits for the current holder;
+  interlocks and limits for the current holder, and raises :class:`EnergyUnitFault` for a unit
+  error that a force-off (abort, pause, fault, from any thread) had to absorb;
 * :meth:`EnergyController.end_tick` (the runner, after every tick) switches off when the holder
   did not renew its request during the tick — a skill that stopped asking, crashed or was
   preempted loses the energy by the end of that tick.
@@ -67,6 +68,12 @@ _BUILT_IN = frozenset({SINGLE_ENERGY_SOURCE, UNIT_HEALTHY})
 
 #: Seconds: clock readings that differ by less are the same instant (float sums of periods).
 CLOCK_EPSILON = 1e-6
+
+
+class EnergyUnitFault(RuntimeError):
+    """The unit failed a call that :meth:`EnergyController.force_off` could not let raise (the
+    energy had to go off first); :meth:`EnergyController.check` raises it on the next tick, and
+    the runner makes it a fault of the run."""
 
 
 class EnergyLimits(BaseModel):
@@ -271,6 +278,10 @@ class EnergyController:
         self._round_start = clock.now()
         # Latches.
         self._inhibit: str | None = None
+        #: A unit error that :meth:`force_off` absorbed (it must never raise before the energy
+        #: is off), with the reason of that force-off; :meth:`check` raises it on the tick
+        #: thread so that it reaches the supervisor as a fault.
+        self._absorbed_error: tuple[str, Exception] | None = None
         self._closed = False
         self._last_refusal: dict[str, tuple[Verdict, tuple[str, ...]]] = {}
         # Off at start (§8.8), whatever state a previous process left the unit in.
@@ -449,8 +460,18 @@ class EnergyController:
         Returns:
             The names of what tripped (interlocks or a cap) if this call switched energy off;
             empty otherwise.
+
+        Raises:
+            EnergyUnitFault: a force-off since the last check met a unit error (once per error).
         """
         alarms: list[tuple[str, Mapping[str, Any]]] = []
+        with self._lock:
+            absorbed, self._absorbed_error = self._absorbed_error, None
+        if absorbed is not None:
+            reason, error = absorbed
+            raise EnergyUnitFault(
+                f"the energy unit failed while being switched off ({reason}): {error!r}"
+            ) from error
         with self._lock:
             active = self._active
             if active is None:
@@ -494,13 +515,27 @@ class EnergyController:
                 now = self._clock.now()
                 self._inhibit = self._inhibit or reason
                 extra = {} if early_error is None else {"early_off_error": repr(early_error)}
-                if self._active is not None:
-                    self._off_locked(OffCause.FORCED, reason, now, **extra)
-                else:
-                    try:
-                        self._unit.off()
-                    finally:
-                        self._log("energy.inhibit", reason=reason, **extra)
+                if early_error is not None:
+                    self._absorb_locked(reason, early_error)
+                try:
+                    if self._active is not None:
+                        self._off_locked(OffCause.FORCED, reason, now, **extra)
+                    else:
+                        try:
+                            self._unit.off()
+                        finally:
+                            self._log("energy.inhibit", reason=reason, **extra)
+                except Exception as exc:
+                    self._absorb_locked(reason, exc)
+                    raise
+
+    def _absorb_locked(self, reason: str, error: Exception) -> None:
+        """Keep the first unit error a force-off met for :meth:`check` to raise. A unit that
+        failed a call is a fault of the run even when the retry switched it off: the fault
+        campaign's run 499 (seed 2026) had a one-call link glitch land on a pause's off, the
+        retry succeed, and the run resume and succeed on a link that had failed."""
+        if self._absorbed_error is None:
+            self._absorbed_error = (reason, error)
 
     def clear_inhibit(self, reason: str) -> None:
         """Lift the latched inhibit (an operator reset). A closed controller stays closed."""

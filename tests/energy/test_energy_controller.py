@@ -19,6 +19,7 @@ from executive.energy import (
     EnergyController,
     EnergyLimits,
     EnergyRequest,
+    EnergyUnitFault,
     InterlockResult,
     OffCause,
     Verdict,
@@ -593,3 +594,42 @@ def test_cap_resolution_is_the_time_between_calls_and_the_overrun_is_recorded(
     clock.advance(0.25)  # the runner stalled right when the cap fell due
     assert energy.check() == ("continuous_cap",)
     assert energy.stats.intervals[-1].duration == 1.25
+
+
+def test_a_unit_error_a_force_off_absorbed_is_raised_by_the_next_check(
+    energy: EnergyController, unit: FakeEnergyUnit, recorder: Recorder
+) -> None:
+    # The fault campaign's run 499: a one-call link glitch meets a pause's off. force_off must
+    # not raise before the energy is off, so it retries and succeeds; the failed call is still
+    # a fault of the run, raised on the tick thread's next check.
+    assert energy.request(HOOK, CUT)
+    unit.raise_on_next_call()
+    energy.force_off("pause")
+    assert not unit.is_on
+    (off,) = events(recorder, "energy.off")
+    assert off["cause"] == "forced"
+    assert "link lost" in off["early_off_error"]
+    with pytest.raises(EnergyUnitFault, match=r"failed while being switched off \(pause\)"):
+        energy.check()
+    assert energy.check() == ()  # raised once
+
+
+def test_a_failed_authoritative_off_is_raised_and_raised_again_by_the_next_check(
+    energy: EnergyController, unit: FakeEnergyUnit
+) -> None:
+    assert energy.request(HOOK, CUT)
+    original_off = unit.off
+    calls = {"n": 0}
+
+    def off_failing_twice() -> None:
+        calls["n"] += 1
+        if calls["n"] <= 2:
+            raise FakeDeviceError("serial write failed")
+        original_off()
+
+    unit.off = off_failing_twice  # type: ignore[method-assign]
+    with pytest.raises(FakeDeviceError):
+        energy.force_off("abort")  # from an operator's thread: make_safe records it
+    unit.off = original_off  # type: ignore[method-assign]
+    with pytest.raises(EnergyUnitFault, match="abort"):
+        energy.check()

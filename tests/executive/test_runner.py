@@ -120,3 +120,21 @@ root:
     assert rig.state is RunState.FAILED
     assert rig.supervisor.reason.startswith("task/the_cause: scripted failure")
     assert "forgiven" not in rig.supervisor.reason
+
+
+def test_a_unit_error_met_by_a_pause_faults_the_run_at_the_next_tick() -> None:
+    # Found by the fault campaign (seed 2026, run 499): a one-call ESU link glitch met the
+    # pause's off, the off was retried and held, and the run resumed and succeeded on a link
+    # that had failed. The pause still makes safe at once; the next tick makes it a FAULT.
+    from tests.console.conftest import energised_rig
+
+    rig = energised_rig()
+    rig.energy_unit.raise_on_next_call()
+    rig.supervisor.pause()
+    assert rig.state is RunState.PAUSED
+    assert not rig.energy_unit.is_on
+    rig.tick()
+    assert rig.state is RunState.FAULTED
+    assert "failed while being switched off (pause)" in rig.supervisor.reason
+    (fault,) = rig.named("safety.fault")
+    assert "EnergyUnitFault" in fault["reason"]

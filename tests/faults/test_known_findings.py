@@ -32,3 +32,17 @@ def test_metrics_never_take_the_run_end_record_down(tmp_path: Path) -> None:
     trees = fc.load_trees(fc.TREE, tmp_path)
     result = fc.run_one(13, 0, fc.CampaignSettings(), trees, tmp_path)
     assert result.error == ""
+
+
+def test_a_link_glitch_met_by_a_pause_faults_the_run(tmp_path: Path) -> None:
+    # Found by `surgex fault-campaign --runs 1000 --seed 2026` (run 499): the glitch's one
+    # failed call was the pause's off; force_off retried it, the energy was off, and the run
+    # resumed and succeeded on a link that had failed (final_state: "esu_glitch demands
+    # faulted, the run became succeeded"). The absorbed error is now raised at the next tick.
+    result = run(tmp_path, [fc.Injection("esu_glitch", 30.0, 0.8, "psm2", True),
+                            fc.Injection("pause_resume", 30.0, 1.6, "psm1", True)])
+    assert result.injected == {"esu_glitch": 1, "pause_resume": 1}
+    assert result.energy_on_at_fault == {"esu_glitch": 1, "pause_resume": 1}
+    assert result.outcome == "faulted", result.reason
+    assert "failed while being switched off (pause)" in result.reason
+    assert result.violations == 0
