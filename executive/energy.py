@@ -57,6 +57,7 @@ from executive.clock import Clock
 from executive.devices.interfaces import EnergyMode, EnergyUnit
 from executive.errors import EnergyRefused
 from executive.events import EventSink
+from executive.recorder import RecorderClosedError
 from executive.tree.units import Duration
 
 #: Name of the built-in interlock for DESIGN §8.10 (reserved; users cannot add it).
@@ -525,6 +526,8 @@ class EnergyController:
                             self._unit.off()
                         finally:
                             self._log("energy.inhibit", reason=reason, **extra)
+                except RecorderClosedError:
+                    raise  # the run's log is closed: the run is over, nothing to fault
                 except Exception as exc:
                     self._absorb_locked(reason, exc)
                     raise

@@ -633,3 +633,14 @@ def test_a_failed_authoritative_off_is_raised_and_raised_again_by_the_next_check
     unit.off = original_off  # type: ignore[method-assign]
     with pytest.raises(EnergyUnitFault, match="abort"):
         energy.check()
+
+
+def test_a_closed_audit_log_in_a_force_off_is_not_taken_for_a_unit_fault(
+    energy: EnergyController, unit: FakeEnergyUnit, recorder: Recorder
+) -> None:
+    energy.request(HOOK, CUT)
+    recorder.close()  # the session's end closed the log
+    with pytest.raises(RecorderClosedError):
+        energy.force_off("abort")
+    assert not unit.is_on
+    assert energy.check() == ()  # no EnergyUnitFault: the unit did not fail
