@@ -95,7 +95,7 @@ class Deadman:
         """Pressed, or still pressed (a refresh)."""
         with self._lock:
             t = self._now()
-            edge = not (self._pressed and t - self._last <= self.timeout + CLOCK_EPSILON)
+            edge = not self._holds(self._pressed, t - self._last)
             self._pressed, self._last, self._source = True, t, source
         if edge:
             self._events.event("deadman.press", source=source)
@@ -111,9 +111,11 @@ class Deadman:
         with self._lock:
             age = self._now() - self._last
             pressed, source = self._pressed, self._source
+        return DeadmanState(self._holds(pressed, age), pressed, age, source)
+
+    def _holds(self, pressed: bool, age: float) -> bool:
         # CLOCK_EPSILON: a tick clock's float sums put 0.4 s after a press at 0.4000000000000001
-        held = pressed and age <= self.timeout + CLOCK_EPSILON
-        return DeadmanState(held, pressed, age, source)
+        return pressed and age <= self.timeout + CLOCK_EPSILON
 
     def interlock(self, request: EnergyRequest) -> InterlockResult:
         """The energy interlock (:data:`DEADMAN_INTERLOCK`): holds while the switch is held."""
