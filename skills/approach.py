@@ -6,7 +6,12 @@ the gallbladder surface, to reach the grasping point". Targets:
 * ``grasp_point`` — the Scene's grasp point (perception already offsets it along the grasping
   direction, DESIGN §9);
 * ``boundary_start`` — the first boundary point (clockwise from the centre), where a
-  dissection round begins.
+  dissection round begins;
+* ``grasp_away`` — a point of the gallbladder's skeleton far from what is left to cut
+  (:func:`~skills.boundary_targets.grasp_away_from`): the dissection map's attached points
+  energy has not been over, and the Scene's boundary points that may still be attached
+  (``dissected``). For a regrasp when what is left lies beside the forceps, where no round can
+  start: the Scene's grasp point lies across the boundary's middle, beside it again.
 
 The goal is the target moved by ``offset`` along the approach direction ``d`` (the tool's
 ``along`` axis, in the camera frame, taken at the start: the tool was aligned before): a
@@ -93,9 +98,9 @@ from executive.geometry import Pose
 from executive.skill import Skill
 from executive.tree.units import Angle, Duration, Length, Speed
 from perception.scene import Scene
-from skills.boundary_targets import first_target, nearest_point
+from skills.boundary_targets import AwayGrasp, first_target, grasp_away_from, nearest_point
 from skills.conditions import tool_points
-from skills.dissection_map import DissectedParams, dissection_of, remaining
+from skills.dissection_map import DissectedParams, boundary_prior, dissection_of, remaining
 from skills.frames import ToolAxis, tool_axis
 from skills.grasp import grasp_misses
 from skills.jaw import jaw_age_problem, read_jaw
@@ -117,7 +122,7 @@ class ApproachParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     arm: str
-    target: Literal["grasp_point", "boundary_start"]
+    target: Literal["grasp_point", "boundary_start", "grasp_away"]
     clear_of: str | None = Field(
         default=None,
         description="boundary_start: the first boundary point at least `clearance` from this "
@@ -128,7 +133,7 @@ class ApproachParams(BaseModel):
                            description="goal beyond (+) or short of (-) the target along 'along'")
     deeper_per_miss: Length = Field(
         default=0.0, ge=0, le=0.002,
-        description="grasp_point: this much further along 'along' for each 'nothing held' the "
+        description="grasp_point, grasp_away: this much further along 'along' for each 'nothing held' the "
                     "arm's grasps gave in a row (blackboard grasp_misses)")
     max_deeper: Length = Field(default=0.002, ge=0, le=0.005,
                                description="the most deeper_per_miss adds to the offset")
@@ -162,7 +167,15 @@ class ApproachParams(BaseModel):
     dissected: DissectedParams | None = Field(
         default=None,
         description="boundary_start: the first point that may still be attached, by the "
-                    "dissection map (skills.dissection_map); None: the Scene's first point")
+                    "dissection map (skills.dissection_map); None: the Scene's first point. "
+                    "grasp_away: how the map says what is left (None: its defaults)")
+    end_margin: Length = Field(
+        default=0.005, ge=0, le=0.03,
+        description="grasp_away: how much nearer what is left than the skeleton's farthest "
+                    "point the grasp lies (off the organ's rim at the skeleton's end)")
+    min_away: Length = Field(
+        default=0.015, gt=0, le=0.05,
+        description="grasp_away: no target nearer than this to what is left to cut")
     jaw: Angle | None = Field(
         default=None,
         description="jaw angle held during the approach (None: the jaw is left alone)",
@@ -255,7 +268,7 @@ class Approach(Skill[ApproachParams]):
         self._latched: FloatArray | None = None
         self._latch_scenes = SceneCounter()
         self._offset = self.params.offset
-        if self.params.target == "grasp_point" and self.params.deeper_per_miss > 0:
+        if self.params.target != "boundary_start" and self.params.deeper_per_miss > 0:
             misses = grasp_misses(self.runtime.blackboard, self.params.arm)
             self._offset += min(misses * self.params.deeper_per_miss, self.params.max_deeper)
         if self.params.jaw is not None:
@@ -294,8 +307,14 @@ class Approach(Skill[ApproachParams]):
                 other = self.arm(self.params.clear_of)
                 avoid = tool_points(self.runtime, self.params.clear_of, instrument_of(other),
                                     self.params.max_scene_age)
-            seen = scene_target(scene, self.params.target, avoid, self.params.clearance,
-                                self._boundary(scene))
+            if self.params.target == "grasp_away":
+                away = self._grasp_away(scene)
+                if away.point is None:
+                    return self.fail(f"no target: grasp_away ({away.reason})")
+                seen = away.point
+            else:
+                seen = scene_target(scene, self.params.target, avoid, self.params.clearance,
+                                    self._boundary(scene))
             if seen is None:
                 why = "; ".join(scene.errors) or "not in the Scene"
                 if self.params.target == "boundary_start" and self.params.dissected is not None:
@@ -379,6 +398,18 @@ class Approach(Skill[ApproachParams]):
             return np.asarray(scene.boundary_points, dtype=np.float64)
         return remaining(scene.boundary_points, dissection_of(self.runtime),
                          self.params.dissected)
+
+    def _grasp_away(self, scene: Scene) -> AwayGrasp:
+        """The ``grasp_away`` target: the skeleton far from what may still be attached, by the
+        map (what energy has not been over) and by the Scene's boundary."""
+        params = self.params.dissected or DissectedParams()
+        dissection = dissection_of(self.runtime)
+        left = [remaining(scene.boundary_points, dissection, params)]
+        if dissection is not None and dissection.mapped:
+            left.append(boundary_prior(dissection, params))
+        return grasp_away_from(scene.skeleton_points, np.vstack(left),
+                               end_margin=self.params.end_margin,
+                               min_clearance=self.params.min_away)
 
     def _blind_problem(self, arm: Any, tip: FloatArray, goal: FloatArray) -> str | None:
         return blind_travel_problem(arm.correction, {"goal": goal, "tip": tip},

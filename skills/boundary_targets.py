@@ -13,7 +13,9 @@ Pure functions over arrays, so the rule can be tested on synthetic boundaries wi
 * :func:`target_problem` — the safety check of DESIGN §8.5, run on every target before the
   hook moves toward it: ≤ 10 mm from the tip and within ±60° of the boundary direction;
 * :func:`distance_to_boundary` — the tip's distance from the boundary polyline, for the
-  energy interlock (§8.7: tip within 2 mm of the boundary).
+  energy interlock (§8.7: tip within 2 mm of the boundary);
+* :func:`grasp_away_from` — a grasp on the gallbladder's skeleton far from what is left to cut,
+  for a regrasp when every attachment left lies beside the forceps.
 
 Nothing here depends on the order of the points except :func:`first_target` and the fallback
 orientation of :func:`boundary_direction`: a boundary served in reverse order gives the same
@@ -267,3 +269,45 @@ def distance_to_boundary(
             closest = a + ab * t[:, None]
             best = min(best, float(np.min(np.linalg.norm(closest - p, axis=1))))
     return best
+
+
+@dataclass(frozen=True)
+class AwayGrasp:
+    """A grasp target chosen away from what is left to cut, or why there is none."""
+
+    point: FloatArray | None
+    clearance: float  # metres from the point (or the skeleton's farthest one) to what is left
+    reason: str | None = None
+
+
+def grasp_away_from(skeleton: npt.ArrayLike, left: npt.ArrayLike, *, end_margin: float,
+                    min_clearance: float) -> AwayGrasp:
+    """The skeleton point to grasp so that the forceps stands far from ``left`` (the boundary
+    that may still be attached): the farthest skeleton point from all of ``left``, stepped back
+    by ``end_margin`` toward it (the skeleton's end lies near the organ's tip, where the jaws
+    would close on its rim), and no nearer than ``min_clearance`` to any of it.
+
+    The Scene's own grasp point lies across the boundary's middle (:mod:`perception.boundary`),
+    and what the last rounds leave uncut lies there, beside the forceps: the hook's start must
+    keep 8 mm from the forceps for the 5 mm energy interlock, so no round could start (the
+    ``fossa`` twin, seeds 2003 and 2004: 39 passes without a start). Grasping the sac's far end
+    and pulling it again moves the forceps off what is left. Order-free: the skeleton's points
+    need not be ordered along its path.
+    """
+    points = _points(skeleton)
+    avoid = _points(left)
+    if points.shape[0] == 0:
+        return AwayGrasp(None, math.nan, "no skeleton points")
+    if avoid.shape[0] == 0:
+        return AwayGrasp(None, math.nan, "nothing left to cut to grasp away from")
+    distance = min_distances(points, avoid)
+    farthest = float(distance.max())
+    ok = (distance >= min_clearance) & (distance <= farthest - end_margin)
+    if not np.any(ok):
+        return AwayGrasp(None, farthest, (
+            f"the skeleton's farthest point lies {farthest * 1e3:.1f} mm from what is left; "
+            f"a grasp needs {min_clearance * 1e3:.1f} mm after a {end_margin * 1e3:.1f} mm "
+            "step back from the skeleton's end"))
+    candidates = np.flatnonzero(ok)
+    best = int(candidates[np.argmax(distance[candidates])])
+    return AwayGrasp(np.asarray(points[best], dtype=np.float64), float(distance[best]))

@@ -16,8 +16,10 @@ guards on every tick, returning the values it decided on so a trip in the audit 
   with ``traction_key``, the last traction check (:mod:`skills.traction_check`) found the edge
   free; or, where that verdict was felt (:mod:`skills.feel_traction`: nothing pulls the forceps
   back), free while the map shows no boundary that may be attached.
-* ``attached_boundary(min_points, dissected)`` — the fresh Scene shows at least ``min_points``
-  boundary points that may still be attached: something left to cut.
+* ``attached_boundary(min_points, dissected, clear_of)`` — the fresh Scene shows at least
+  ``min_points`` boundary points that may still be attached: something left to cut; with
+  ``clear_of``, that many of them ``clearance`` clear of that arm's tool (where a round can
+  start).
 * ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
   boundary polyline (of the last ``recent`` seconds of Scenes: cutting removes the boundary
   under the hook).
@@ -45,7 +47,7 @@ from executive.conditions import Condition, ConditionResult
 from executive.runtime import Runtime
 from executive.tree.units import Angle, Duration, Length
 from perception.scene import Scene, TrackState
-from skills.boundary_targets import distance_to_boundary
+from skills.boundary_targets import clear_of, distance_to_boundary
 from skills.dissection_map import (
     AttachedEvidence,
     BareWatch,
@@ -277,27 +279,61 @@ class Separated(Condition[SeparatedParams]):
 class AttachedBoundaryParams(_Params):
     min_points: int = Field(default=5, ge=1)
     dissected: DissectedParams = Field(default_factory=DissectedParams)
+    clear_of: str | None = Field(
+        default=None,
+        description="count only points at least `clearance` from this arm's tool (its true "
+                    "tip and tracked keypoints): where a round may start (approach's clear_of)")
+    clearance: Length = Field(default=0.008, gt=0, le=0.03)
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
 
 
 class AttachedBoundary(Condition[AttachedBoundaryParams]):
     """The fresh Scene shows at least ``min_points`` boundary points that may still be
-    attached, by the dissection map; without a map, every boundary point counts."""
+    attached, by the dissection map; without a map, every boundary point counts.
+
+    With ``clear_of``, only those at least ``clearance`` from that arm's tool count: the
+    ``approach`` to a round's start keeps its start as far from the forceps (``clear_of:
+    psm2, clearance: 8 mm`` in ``dissect_round.yaml``), so when this fails with attached
+    points left, they all lie beside the forceps and no round can start until it moves.
+    """
 
     Params = AttachedBoundaryParams
 
     def check(self, runtime: Runtime) -> ConditionResult:
-        scene, problem = _fresh(runtime, self.params.max_age)
+        p = self.params
+        scene, problem = _fresh(runtime, p.max_age)
         if problem is not None or scene is None:
             return ConditionResult(False, str(problem))
         points = finite_points(scene.boundary_points)
-        left = int(remaining_mask(points, dissection_of(runtime), self.params.dissected).sum())
-        values = {"boundary_points": int(points.shape[0]), "attached_points": left}
-        if left < self.params.min_points:
+        attached = points[remaining_mask(points, dissection_of(runtime), p.dissected)]
+        values: dict[str, Any] = {"boundary_points": int(points.shape[0]),
+                                  "attached_points": int(attached.shape[0])}
+        if p.clear_of is None:
+            left = int(attached.shape[0])
+            if left < p.min_points:
+                return ConditionResult(
+                    False, f"{left} of {points.shape[0]} boundary points may still be attached "
+                    f"(< {p.min_points}); the rest cut over or moved off", values)
+            return ConditionResult(True, values=values)
+        if p.clear_of not in runtime.arms:
+            return ConditionResult(False, f"arm {p.clear_of!r} is not configured", values)
+        tool = tool_points(runtime, p.clear_of, _instrument(runtime, p.clear_of), p.max_age)
+        clear = int(clear_of(attached, tool, p.clearance).shape[0])
+        values["clear_points"] = clear
+        if clear < p.min_points:
             return ConditionResult(
-                False, f"{left} of {points.shape[0]} boundary points may still be attached "
-                f"(< {self.params.min_points}); the rest cut over or moved off", values)
+                False, f"{clear} of {attached.shape[0]} boundary points that may still be "
+                f"attached lie {p.clearance * 1e3:.0f} mm clear of {p.clear_of} "
+                f"(< {p.min_points})", values)
         return ConditionResult(True, values=values)
+
+
+def _instrument(runtime: Runtime, arm: str) -> str:
+    """The instrument ``arm`` carries: its visual correction's, else the mounted tool."""
+    correction = runtime.visual.get(arm)
+    if correction is not None:
+        return str(correction.instrument)
+    return str(runtime.arms[arm].arm.tool)
 
 
 # -------------------------------------------------------------------------- tip_near_boundary

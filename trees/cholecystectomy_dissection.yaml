@@ -189,6 +189,119 @@ root:
                                             skill: map_boundary
                                             name: map_after_regrasp
                                             params: {frames: 5, max_age: 300 ms}
+                          # What is left to cut lies beside the forceps: the grasp point is
+                          # across the boundary's middle, and the last attachments are often
+                          # there. The round's start keeps 8 mm from the forceps (the energy
+                          # interlock's 5 mm, dissect_round.yaml), so no round can start, and
+                          # pass after pass backed the hook off until it left the workspace
+                          # (the fossa twin, oracle seeds 2003 and 2004: 39 passes without a
+                          # start). Let go and grasp the sac where its skeleton lies farthest
+                          # from what is left, pull it again and map what the new grasp shows.
+                          - selector:
+                              name: start_clear_of_forceps
+                              memory: true
+                              children:
+                                - condition: attached_boundary
+                                  name: attached_clear_of_forceps
+                                  params: {min_points: 3, max_age: 300 ms, clear_of: psm2,
+                                           clearance: 8 mm}
+                                - sequence:
+                                    name: regrasp_away
+                                    children:
+                                      - timeout:
+                                          duration: 10 s
+                                          child:
+                                            skill: retract
+                                            name: clear_hook_for_regrasp
+                                            params: {arm: psm1, distance: 5 mm, along: "-z", speed: 5 mm/s,
+                                                     min_distance: 1 mm}
+                                      - timeout:
+                                          duration: 5 s
+                                          child:
+                                            skill: release
+                                            name: let_go_beside_what_is_left
+                                            params: {arm: psm2, open_angle: 60 deg}
+                                      - timeout:
+                                          duration: 10 s
+                                          child:
+                                            skill: retract
+                                            name: lift_forceps_off
+                                            params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s,
+                                                     min_distance: 2 mm}
+                                      - timeout:
+                                          duration: 3 s
+                                          child:
+                                            skill: wait_for_scene
+                                            name: view_for_regrasp_away
+                                            params: {max_age: 300 ms, min_points: 0, new: true}
+                                      - timeout:
+                                          duration: 20 s
+                                          child:
+                                            skill: align
+                                            name: align_forceps_again
+                                            params: {arm: psm2, role: grasp, max_rate: 15 deg/s,
+                                                     tolerance: 2 deg}
+                                      # as grasp_and_pull.yaml's approach, to the far end
+                                      - timeout:
+                                          duration: 30 s
+                                          child:
+                                            skill: approach
+                                            name: approach_far_from_what_is_left
+                                            params:
+                                              arm: psm2
+                                              target: grasp_away
+                                              dissected: {}
+                                              end_margin: 5 mm
+                                              min_away: 15 mm
+                                              target_mode: latch
+                                              along: "-x"
+                                              offset: 0 mm
+                                              deeper_per_miss: 1 mm
+                                              max_deeper: 2 mm
+                                              speed: 5 mm/s
+                                              tolerance: 0.5 mm
+                                              jaw: 0 deg
+                                              acquire_time: 2 s
+                                              open_jaw: 60 deg
+                                              open_within: 5 mm
+                                              blind_travel: 8 mm
+                                      - timeout:
+                                          duration: 5 s
+                                          child:
+                                            skill: grasp
+                                            name: grasp_far_end
+                                            params: {arm: psm2, open_angle: 60 deg, close_angle: 0 deg,
+                                                     settle: 0.5 s}
+                                      # As grasp_and_pull.yaml's pull, accepting a bowed
+                                      # boundary at the best pull: what is left is short.
+                                      - selector:
+                                          name: tension_from_far_end
+                                          memory: true
+                                          children:
+                                            - timeout:
+                                                duration: 60 s
+                                                child:
+                                                  skill: pull_until_linear
+                                                  name: pull_from_far_end
+                                                  params: {arm: psm2, along: "-z", max_deviation: 0.5 mm,
+                                                           step: 1 mm, max_total: 20 mm, settle_frames: 3,
+                                                           outlier: 6 mm, outlier_jump: 1.5 mm,
+                                                           accept_deviation: 1 mm, overshoot: 0.3 mm,
+                                                           overshoot_steps: 2, plateau_steps: 3,
+                                                           plateau_gain: 0.05 mm, tear_margin: 2 mm}
+                                            - sequence:
+                                                name: accept_bowed_from_far_end
+                                                children:
+                                                  - condition: holding
+                                                    params: {arm: psm2}
+                                                  - condition: boundary_linear
+                                                    params: {max_deviation: 2.5 mm}
+                                      - timeout:
+                                          duration: 5 s
+                                          child:
+                                            skill: map_boundary
+                                            name: map_after_regrasp_away
+                                            params: {frames: 5, max_age: 300 ms}
                           - subtree: dissect_round
                     # Nothing left to cut (the last attachments were cut, possibly in the middle
                     # of a round): look at the next Scene; if the map still finds nothing
