@@ -8,10 +8,10 @@ the gallbladder surface, to reach the grasping point". Targets:
 * ``boundary_start`` — the first boundary point (clockwise from the centre), where a
   dissection round begins;
 * ``grasp_away`` — a point of the gallbladder's skeleton far from what is left to cut
-  (:func:`~skills.boundary_targets.grasp_away_from`): the dissection map's attached points
-  energy has not been over, and the Scene's boundary points that may still be attached
-  (``dissected``). For a regrasp when what is left lies beside the forceps, where no round can
-  start: the Scene's grasp point lies across the boundary's middle, beside it again.
+  (:func:`~skills.dissection_map.away_grasp`): the Scene's boundary points that may still be
+  attached (``dissected``), where a round's start would lie. For a regrasp when what is left
+  lies beside the forceps, where no round can start: the Scene's grasp point lies across the
+  boundary's middle, beside it again.
 
 The goal is the target moved by ``offset`` along the approach direction ``d`` (the tool's
 ``along`` axis, in the camera frame, taken at the start: the tool was aligned before): a
@@ -98,9 +98,9 @@ from executive.geometry import Pose
 from executive.skill import Skill
 from executive.tree.units import Angle, Duration, Length, Speed
 from perception.scene import Scene
-from skills.boundary_targets import AwayGrasp, first_target, grasp_away_from, nearest_point
+from skills.boundary_targets import AwayGrasp, first_target, nearest_point
 from skills.conditions import tool_points
-from skills.dissection_map import DissectedParams, boundary_prior, dissection_of, remaining
+from skills.dissection_map import DissectedParams, away_grasp, dissection_of, remaining
 from skills.frames import ToolAxis, tool_axis
 from skills.grasp import grasp_misses
 from skills.jaw import jaw_age_problem, read_jaw
@@ -133,8 +133,8 @@ class ApproachParams(BaseModel):
                            description="goal beyond (+) or short of (-) the target along 'along'")
     deeper_per_miss: Length = Field(
         default=0.0, ge=0, le=0.002,
-        description="grasp_point, grasp_away: this much further along 'along' for each 'nothing held' the "
-                    "arm's grasps gave in a row (blackboard grasp_misses)")
+        description="grasp_point, grasp_away: this much further along 'along' for each "
+                    "'nothing held' the arm's grasps gave in a row (blackboard grasp_misses)")
     max_deeper: Length = Field(default=0.002, ge=0, le=0.005,
                                description="the most deeper_per_miss adds to the offset")
     speed: Speed = Field(default=0.005, gt=0, le=0.02)
@@ -307,6 +307,7 @@ class Approach(Skill[ApproachParams]):
                 other = self.arm(self.params.clear_of)
                 avoid = tool_points(self.runtime, self.params.clear_of, instrument_of(other),
                                     self.params.max_scene_age)
+            seen: FloatArray | None
             if self.params.target == "grasp_away":
                 away = self._grasp_away(scene)
                 if away.point is None:
@@ -400,16 +401,10 @@ class Approach(Skill[ApproachParams]):
                          self.params.dissected)
 
     def _grasp_away(self, scene: Scene) -> AwayGrasp:
-        """The ``grasp_away`` target: the skeleton far from what may still be attached, by the
-        map (what energy has not been over) and by the Scene's boundary."""
-        params = self.params.dissected or DissectedParams()
-        dissection = dissection_of(self.runtime)
-        left = [remaining(scene.boundary_points, dissection, params)]
-        if dissection is not None and dissection.mapped:
-            left.append(boundary_prior(dissection, params))
-        return grasp_away_from(scene.skeleton_points, np.vstack(left),
-                               end_margin=self.params.end_margin,
-                               min_clearance=self.params.min_away)
+        """The ``grasp_away`` target: the skeleton far from the Scene's boundary points that
+        may still be attached (by the map), where a round's start would lie."""
+        return away_grasp(scene, dissection_of(self.runtime), self.params.dissected,
+                          end_margin=self.params.end_margin, min_away=self.params.min_away)
 
     def _blind_problem(self, arm: Any, tip: FloatArray, goal: FloatArray) -> str | None:
         return blind_travel_problem(arm.correction, {"goal": goal, "tip": tip},

@@ -304,8 +304,10 @@ def grasp_away_from(skeleton: npt.ArrayLike, left: npt.ArrayLike, *, end_margin:
     farthest = float(distance.max())
     ok = (distance >= min_clearance) & (distance <= farthest - end_margin)
     if not np.any(ok):
+        span = float(np.linalg.norm(avoid.max(axis=0) - avoid.min(axis=0)))
         return AwayGrasp(None, farthest, (
-            f"the skeleton's farthest point lies {farthest * 1e3:.1f} mm from what is left; "
+            f"the skeleton's farthest point lies {farthest * 1e3:.1f} mm from what is left "
+            f"({avoid.shape[0]} points across {span * 1e3:.1f} mm); "
             f"a grasp needs {min_clearance * 1e3:.1f} mm after a {end_margin * 1e3:.1f} mm "
             "step back from the skeleton's end"))
     candidates = np.flatnonzero(ok)

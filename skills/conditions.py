@@ -20,6 +20,8 @@ guards on every tick, returning the values it decided on so a trip in the audit 
   ``min_points`` boundary points that may still be attached: something left to cut; with
   ``clear_of``, that many of them ``clearance`` clear of that arm's tool (where a round can
   start).
+* ``grasp_away_clear(end_margin, min_away)`` — the Scene's skeleton offers a grasp that far
+  from what is left to cut (``approach``'s ``grasp_away``): a regrasp there is worth letting go.
 * ``tip_near_boundary(arm, max_distance)`` — DESIGN §8.7: the hook's tip within 2 mm of the
   boundary polyline (of the last ``recent`` seconds of Scenes: cutting removes the boundary
   under the hook).
@@ -53,6 +55,7 @@ from skills.dissection_map import (
     BareWatch,
     DissectedParams,
     DissectionMap,
+    away_grasp,
     dissection_of,
     look_up,
     remaining_mask,
@@ -334,6 +337,39 @@ def _instrument(runtime: Runtime, arm: str) -> str:
     if correction is not None:
         return str(correction.instrument)
     return str(runtime.arms[arm].arm.tool)
+
+
+# ---------------------------------------------------------------------------- grasp_away_clear
+
+
+class GraspAwayClearParams(_Params):
+    dissected: DissectedParams = Field(default_factory=DissectedParams)
+    end_margin: Length = Field(default=0.005, ge=0, le=0.03)
+    min_away: Length = Field(default=0.015, gt=0, le=0.05)
+    max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+
+class GraspAwayClear(Condition[GraspAwayClearParams]):
+    """The fresh Scene's skeleton has a grasp ``min_away`` from what is left to cut
+    (:func:`skills.dissection_map.away_grasp`, as ``approach``'s ``grasp_away`` target reads
+    it): checked *before* the forceps lets go to grasp there, so a sac that offers no such
+    grasp is not released for nothing (the ``fossa`` twin, oracle seed 2004: four regrasps
+    let go, found no grasp 15 mm away and grasped beside what was left again)."""
+
+    Params = GraspAwayClearParams
+
+    def check(self, runtime: Runtime) -> ConditionResult:
+        p = self.params
+        scene, problem = _fresh(runtime, p.max_age)
+        if problem is not None or scene is None:
+            return ConditionResult(False, str(problem))
+        away = away_grasp(scene, dissection_of(runtime), p.dissected, end_margin=p.end_margin,
+                          min_away=p.min_away)
+        values = {"clearance_mm": away.clearance * 1e3, "min_away_mm": p.min_away * 1e3}
+        if away.point is None:
+            return ConditionResult(False, f"no grasp away from what is left: {away.reason}",
+                                   values)
+        return ConditionResult(True, values=values)
 
 
 # -------------------------------------------------------------------------- tip_near_boundary

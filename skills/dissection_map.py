@@ -46,7 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from executive.runtime import Runtime
 from executive.tree.units import Length
 from perception.scene import Scene
-from skills.boundary_targets import min_distances
+from skills.boundary_targets import AwayGrasp, grasp_away_from, min_distances
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -194,6 +194,21 @@ def remaining(boundary: npt.ArrayLike, dissection: DissectionMap | None,
     """The (finite) boundary points that may still be attached, in the boundary's order."""
     points = _points(boundary)
     return np.asarray(points[remaining_mask(points, dissection, params)], dtype=np.float64)
+
+
+def away_grasp(scene: Scene, dissection: DissectionMap | None, params: DissectedParams | None,
+               *, end_margin: float, min_away: float) -> AwayGrasp:
+    """Where to grasp the sac away from what is left to cut: its skeleton far from the Scene's
+    boundary points that may still be attached (:func:`remaining`), where a round would start.
+
+    Not from the map's uncut points (:func:`boundary_prior`): a round starts only on the
+    Scene's boundary, and a stretch the hook cut from a millimetre aside (the twin's cut reaches
+    1.5 mm, ``cut_radius`` counts 1 mm) keeps uncut map points along it that no round would
+    start on.
+    """
+    left = remaining(scene.boundary_points, dissection, params or DissectedParams())
+    return grasp_away_from(scene.skeleton_points, left, end_margin=end_margin,
+                           min_clearance=min_away)
 
 
 def uncut_mask(dissection: DissectionMap, params: DissectedParams) -> BoolArray:

@@ -11,6 +11,13 @@ include:
   grasp_and_pull: grasp_and_pull.yaml
   dissect_round: dissect_round.yaml
 
+blackboard:
+  # A regrasp away from what is left (round_while_attached): the skeleton point this much
+  # nearer it than the skeleton's farthest, and no nearer than away_min (the start's 8 mm
+  # from the forceps and the jaws' reach of their keypoints).
+  away_margin: 5 mm
+  away_min: 15 mm
+
 root:
   sequence:
     name: cholecystectomy_dissection
@@ -208,6 +215,12 @@ root:
                                 - sequence:
                                     name: regrasp_away
                                     children:
+                                      # before letting go: a sac with nothing far enough
+                                      # from what is left is not released for nothing
+                                      - condition: grasp_away_clear
+                                        name: far_end_to_grasp
+                                        params: {dissected: {}, end_margin: $away_margin,
+                                                 min_away: $away_min, max_age: 300 ms}
                                       - timeout:
                                           duration: 10 s
                                           child:
@@ -251,8 +264,8 @@ root:
                                               arm: psm2
                                               target: grasp_away
                                               dissected: {}
-                                              end_margin: 5 mm
-                                              min_away: 15 mm
+                                              end_margin: $away_margin
+                                              min_away: $away_min
                                               target_mode: latch
                                               along: "-x"
                                               offset: 0 mm

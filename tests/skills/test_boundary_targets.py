@@ -14,6 +14,7 @@ from skills.boundary_targets import (
     boundary_direction,
     distance_to_boundary,
     first_target,
+    grasp_away_from,
     select_next_target,
     target_problem,
 )
@@ -196,3 +197,46 @@ def test_a_round_does_not_start_on_a_short_fragment_before_a_gap() -> None:
     start = first_target(stray)
     assert start is not None
     assert np.allclose(start, stray[0])
+
+
+# ---------------------------------------------------------------------------- grasp_away_from
+
+#: A sac's skeleton along x from -30 to 30 mm, 10 mm beside its boundary (y = 0).
+SKELETON = np.column_stack([np.linspace(-0.03, 0.03, 121), np.full(121, -0.01), np.full(121, 0.1)])
+
+
+def test_the_grasp_away_lies_at_the_far_end_stepped_back_from_it() -> None:
+    left = np.column_stack([np.linspace(-0.03, -0.024, 13), np.zeros(13), np.full(13, 0.1)])
+    choice = grasp_away_from(SKELETON, left, end_margin=0.005, min_clearance=0.015)
+    assert choice.point is not None
+    assert choice.reason is None
+    # the far end (x = 30 mm) is 54.9 mm from what is left; 5 mm nearer it, on the skeleton
+    farthest = math.hypot(0.054, 0.01)
+    assert choice.clearance == pytest.approx(farthest - 0.005, abs=5e-4)  # 0.5 mm spacing
+    assert choice.point[0] == pytest.approx(0.0249, abs=6e-4)
+    assert np.any(np.all(np.isclose(SKELETON, choice.point), axis=1))
+    # the skeleton's order does not matter
+    again = grasp_away_from(SKELETON[::-1], left, end_margin=0.005, min_clearance=0.015)
+    assert again.point is not None
+    assert np.allclose(again.point, choice.point)
+
+
+def test_no_grasp_away_when_the_whole_skeleton_lies_near_what_is_left() -> None:
+    left = np.column_stack([np.linspace(-0.03, 0.03, 61), np.zeros(61), np.full(61, 0.1)])
+    choice = grasp_away_from(SKELETON, left, end_margin=0.005, min_clearance=0.015)
+    assert choice.point is None
+    assert choice.clearance == pytest.approx(0.01, abs=1e-4)
+    assert choice.reason == ("the skeleton's farthest point lies 10.0 mm from what is left (61 "
+                             "points across 60.0 mm); a grasp needs 15.0 mm after a 5.0 mm step "
+                             "back from the skeleton's end")
+
+
+@pytest.mark.parametrize(("skeleton", "left", "reason"), [
+    (np.full((3, 3), np.nan), SKELETON[:2], "no skeleton points"),
+    (SKELETON, np.zeros((0, 3)), "nothing left to cut to grasp away from"),
+])
+def test_no_grasp_away_without_a_skeleton_or_anything_left(
+        skeleton: np.ndarray, left: np.ndarray, reason: str) -> None:
+    choice = grasp_away_from(skeleton, left, end_margin=0.005, min_clearance=0.015)
+    assert choice.point is None
+    assert choice.reason == reason

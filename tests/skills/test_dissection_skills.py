@@ -15,6 +15,8 @@ from perception.scene import Scene
 from skills.conditions import (
     AttachedBoundary,
     AttachedBoundaryParams,
+    GraspAwayClear,
+    GraspAwayClearParams,
     Separated,
     SeparatedParams,
 )
@@ -432,3 +434,87 @@ def test_an_instrument_beside_the_maps_end_does_not_bar_separation(
     result = check.check(rig.runtime)
     assert result.values["uncut_unseen"] == unseen
     assert result.ok is separated, result.reason
+
+
+# ------------------------------------------------- what is left beside the forceps: regrasp
+
+
+def test_attached_boundary_clear_of_the_forceps_counts_only_where_a_round_can_start() -> None:
+    """The round's start keeps 8 mm from the forceps (dissect_round.yaml): attached points all
+    within 8 mm of it mean no round can start (the fossa twin, seeds 2003, 2004)."""
+    scene = toward_the_forceps(0.0, None)
+    points = scene.boundary_points  # x from 10 mm to -20 mm; the forceps at x = -10 mm
+    clear = AttachedBoundary(AttachedBoundaryParams(
+        min_points=3, clear_of="psm2", clearance=0.008))  # type: ignore[arg-type]
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0}),
+                            LiveScenes(toward_the_forceps)), DissectionMap(points))
+    rig.runtime.refresh_scene()
+    result = clear.check(rig.runtime)
+    assert result.ok, result.reason
+    assert result.values["clear_points"] >= 10  # x from 10 mm to -2 mm, and -18 mm on
+    # cut over but for x = -17 ... -3 mm: what is left lies within 7 mm of the forceps
+    cut = points[np.abs(points[:, 0] + 0.010) > 0.0075]
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0}),
+                            LiveScenes(toward_the_forceps)), DissectionMap(points, cut=cut))
+    rig.runtime.refresh_scene()
+    result = clear.check(rig.runtime)
+    assert not result.ok
+    left = result.values["attached_points"]
+    assert left == 13  # x = -16 ... -4 mm: more than 1 mm (cut_radius) from the cut
+    assert result.values["clear_points"] == 0
+    assert result.reason == (f"0 of {left} boundary points that may still be attached lie "
+                             "8 mm clear of psm2 (< 3)")
+    # without clear_of the same points are something left to cut
+    assert AttachedBoundary(AttachedBoundaryParams(min_points=3)).check(rig.runtime).ok
+
+
+def test_approach_grasp_away_goes_to_the_skeleton_far_from_what_is_left() -> None:
+    params = {"arm": "psm2", "target": "grasp_away", "along": "+z", "speed": "5 mm/s",
+              "dissected": {}}
+    scene = make_scene(0.0, shape="curved")  # boundary x -15 ... 15 mm, skeleton 10 mm aside
+    points = scene.boundary_points
+    uncut = points[:, 0] < -0.010  # only the first 5 mm of the boundary is left
+    rig = with_map(rig_with(one_skill_tree("approach", params)),
+                   DissectionMap(points, cut=points[~uncut]))
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    tip = camera_tip(rig, "psm2")
+    skeleton = scene.skeleton_points
+    assert np.linalg.norm(skeleton - tip, axis=1).min() < 6e-4  # on the skeleton
+    assert tip[0] > 0.005  # its far half
+    left = np.linalg.norm(points[uncut] - tip, axis=1).min()
+    assert left >= 0.015  # min_away
+    farthest = np.linalg.norm(skeleton[:, None] - points[uncut][None], axis=2).min(axis=1).max()
+    assert left == pytest.approx(farthest - 0.005, abs=1.5e-3)  # end_margin, 1.6 mm spacing
+
+
+def test_approach_grasp_away_fails_where_nothing_is_far_enough() -> None:
+    params = {"arm": "psm2", "target": "grasp_away", "along": "+z", "dissected": {}}
+    rig = run(rig_with(one_skill_tree("approach", params)))  # no map: the whole boundary left
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith(
+        "no target: grasp_away (the skeleton's farthest point lies 10.")
+    assert rig.arms["psm2"].servo_goals == []  # nothing moved
+
+
+def test_grasp_away_clear_says_whether_the_sac_offers_a_grasp_far_from_what_is_left() -> None:
+    points = make_scene(0.0, shape="curved").boundary_points  # x -15 ... 15 mm
+    clear = GraspAwayClear(GraspAwayClearParams(
+        end_margin=0.005, min_away=0.015))  # type: ignore[arg-type]
+    uncut = points[:, 0] < -0.010
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0})),
+                   DissectionMap(points, cut=points[~uncut]))
+    rig.runtime.refresh_scene()
+    result = clear.check(rig.runtime)
+    assert result.ok, result.reason
+    assert result.values["clearance_mm"] >= 15.0
+    # the middle left: the skeleton's ends lie 14 mm from it, 10 mm aside and 10 mm along
+    middle = np.abs(points[:, 0]) < 0.004
+    rig = with_map(rig_with(one_skill_tree("wait_for_scene", {"min_points": 0})),
+                   DissectionMap(points, cut=points[~middle]))
+    rig.runtime.refresh_scene()
+    result = clear.check(rig.runtime)
+    assert not result.ok
+    assert result.reason.startswith("no grasp away from what is left: the skeleton's farthest "
+                                    "point lies 1")
+    assert result.values["clearance_mm"] < 15.0

@@ -34,21 +34,29 @@ PER_SAGITTA = float(make_scene(0.0, shape="curved", sagitta=0.001).boundary_devi
 class Tissue:
     """Boundary bow from the forceps' pull; cut where the energised hook dwells."""
 
-    def __init__(self, bow: float = 0.0015, floor: float = 0.0002) -> None:
+    def __init__(self, bow: float = 0.0015, floor: float = 0.0002, *, n_points: int = 20,
+                 length: float = 0.03, grasp_shift: float = 0.0) -> None:
         self.bow = bow  # the deviation before the pull, metres
         self.floor = floor  # the least the pull can bring it to
+        self.n_points, self.length = n_points, length
+        self.grasp_shift = grasp_shift  # the grasp point moved this far toward the boundary
         self.cut: set[int] = set()
-        self.dwell = np.zeros(20)
+        self.dwell = np.zeros(n_points)
         self.last_t = 0.0
         self.points = np.zeros((0, 3))  # the latest Scene's whole boundary, cut or not
         self.grasp_y = float(make_scene(0.0, shape="curved").grasp_point[1])  # type: ignore[index]
+        self.grasp_y += grasp_shift
 
     def __call__(self, t: float, rig: Rig | None) -> Scene:
         pulled = 0.0
         if rig is not None and rig.arms["psm2"].jaw.holding_tissue:
             pulled = max(0.0, self.grasp_y - float(camera_tip(rig, "psm2")[1]))
         deviation = max(self.bow - 0.25 * pulled, self.floor)
-        scene = make_scene(t, shape="curved", sagitta=deviation / PER_SAGITTA, latency=LATENCY)
+        scene = make_scene(t, shape="curved", sagitta=deviation / PER_SAGITTA, latency=LATENCY,
+                           n_points=self.n_points, length=self.length)
+        if self.grasp_shift and scene.grasp_point is not None:
+            scene = dataclasses.replace(
+                scene, grasp_point=scene.grasp_point + [0.0, self.grasp_shift, 0.0])
         points = self.points = scene.boundary_points
         dt, self.last_t = max(0.0, t - self.last_t), t
         near = np.zeros(points.shape[0], dtype=bool)
@@ -375,3 +383,37 @@ def test_a_stump_of_three_attached_boundary_points_gets_a_round_of_its_own() -> 
     n = tissue.points.shape[0]
     neck = set(range(n - 3, n))
     assert neck <= tissue.cut, f"of the neck's points, cut: {sorted(neck & tissue.cut)}"
+
+
+def test_what_is_left_beside_the_forceps_is_grasped_away_from_and_cut() -> None:
+    # The fossa twin (oracle seeds 2003, 2004, fifteenth session): the last attachments lay
+    # beside the forceps, which holds the sac across the boundary's middle; the round's start
+    # keeps 8 mm from it, so 39 passes found no start. Here a 60 mm boundary bows 0.6 mm, and
+    # its grasp point lies 3 mm nearer it than the middle of skeleton and boundary: a 2 mm pull
+    # straightens it and leaves the forceps 3 mm from the boundary's middle.
+    tissue = Tissue(bow=0.0006, n_points=40, length=0.06, grasp_shift=0.003)
+    rig, _ = rig_for("cholecystectomy_dissection.yaml", tissue)
+    rig.start()
+    rig.tick_until(lambda r: any(e["node"].endswith("map_after_regrasp_away")
+                                 for e in r.named("node.end")), max_ticks=8000)
+    cut_before = set(tissue.cut)
+    rig.tick_until(lambda r: r.state.terminal, max_ticks=8000)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert len(tissue.cut) >= 36  # fewer than 5 points left show no boundary (the model)
+    ends = [(e["node"].rsplit("/", 1)[-1], e) for e in rig.named("node.end")]
+    away = ["clear_hook_for_regrasp", "let_go_beside_what_is_left", "lift_forceps_off",
+            "view_for_regrasp_away", "align_forceps_again", "approach_far_from_what_is_left",
+            "grasp_far_end", "pull_from_far_end", "map_after_regrasp_away"]
+    done = [name for name, e in ends if name in away and e["reason"] == "succeeded"]
+    assert done == away  # once, in order
+    # the middle, beside the first grasp, was cut after the regrasp, with energy
+    regrasped = next(e["t"] for name, e in ends if name == "map_after_regrasp_away")
+    middle = {i for i in range(40) if abs(tissue.points[i, 0]) < 0.002}
+    assert not middle & cut_before
+    assert middle <= tissue.cut
+    assert [s for s, _, _ in rig.energy_unit.on_intervals() if s > regrasped]
+    # no energy from the hook's clearing to the end of the new pull
+    cleared = next(e["t"] for e in rig.named("node.start")
+                   if e["node"].endswith("clear_hook_for_regrasp"))
+    assert not [s for s, e, _ in rig.energy_unit.on_intervals()
+                if s < regrasped and (e is None or e > cleared)]
