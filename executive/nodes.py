@@ -451,10 +451,17 @@ class ConditionLeaf(RuntimeNode, Behaviour):
         self._take_runtime(kwargs)
 
     def update(self) -> Status:
+        previous = self.last
         try:
             self.last = self.condition.check(self.runtime)
         except Exception as exc:
             self.last = ConditionResult(False, f"{type(exc).__name__}: {exc}")
+        # A leaf decides which branch runs (a regrasp, a round, a look), so the audit log says
+        # what it held on; only when its outcome or reason changes, as a leaf polled by a
+        # running selector is checked every tick.
+        if previous is None or (previous.ok, previous.reason) != (self.last.ok, self.last.reason):
+            self._event("condition.result", ok=self.last.ok,
+                        reason=self.last.reason, values=self.last.values)
         return Status.SUCCESS if self.last.ok else Status.FAILURE
 
 

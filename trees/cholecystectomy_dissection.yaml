@@ -15,8 +15,8 @@ blackboard:
   # A regrasp away from what is left (round_while_attached): the skeleton point this much
   # nearer it than the skeleton's farthest, and no nearer than away_min (the start's 8 mm
   # from the forceps and the jaws' reach of their keypoints).
-  away_margin: 5 mm
-  away_min: 15 mm
+  away_margin: 3 mm
+  away_min: 12 mm
 
 root:
   sequence:

@@ -173,6 +173,29 @@ def test_repeat_until_stops_when_the_condition_holds() -> None:
     assert until["values"] == {"key": "separated", "value": "True"}  # as the condition says it
 
 
+def test_a_condition_leaf_logs_what_it_decided_on_when_that_changes() -> None:
+    # A leaf picks the branch (a regrasp, a round, a look): the audit log says why, once per
+    # change, not on every tick a running selector polls it.
+    rig = Rig.from_yaml(tree("""
+  selector:
+    children:
+      - condition: blackboard_true
+        name: done_yet
+        params: {key: done}
+      - {skill: scripted, params: {outcome: running}}
+""", "blackboard:\n  done: false"))
+    rig.start()
+    for _ in range(5):
+        rig.tick()
+    rig.runtime.blackboard.write("done", True, "test")
+    rig.tick_until(lambda r: r.state.terminal)
+    results = rig.named("condition.result")
+    assert [r["ok"] for r in results] == [False, True]
+    assert all(r["node"].endswith("done_yet") for r in results)
+    assert results[0]["reason"]
+    assert results[1]["values"] == {"key": "done", "value": "True"}
+
+
 def test_repeat_until_gives_up_after_max_repetitions() -> None:
     rig = Rig.from_yaml(tree("""
   repeat:
