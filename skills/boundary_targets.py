@@ -285,7 +285,8 @@ def grasp_away_from(skeleton: npt.ArrayLike, left: npt.ArrayLike, *, end_margin:
     """The skeleton point to grasp so that the forceps stands far from ``left`` (the boundary
     that may still be attached): the farthest skeleton point from all of ``left``, stepped back
     by ``end_margin`` toward it (the skeleton's end lies near the organ's tip, where the jaws
-    would close on its rim), and no nearer than ``min_clearance`` to any of it.
+    would close on its rim) — the skeleton point nearest that — and no nearer than
+    ``min_clearance`` to any of it.
 
     The Scene's own grasp point lies across the boundary's middle (:mod:`perception.boundary`),
     and what the last rounds leave uncut lies there, beside the forceps: the hook's start must
@@ -302,14 +303,18 @@ def grasp_away_from(skeleton: npt.ArrayLike, left: npt.ArrayLike, *, end_margin:
         return AwayGrasp(None, math.nan, "nothing left to cut to grasp away from")
     distance = min_distances(points, avoid)
     farthest = float(distance.max())
-    ok = (distance >= min_clearance) & (distance <= farthest - end_margin)
-    if not np.any(ok):
+    ok = distance >= min_clearance
+    if not np.any(ok) or farthest - end_margin < min_clearance:
         span = float(np.linalg.norm(avoid.max(axis=0) - avoid.min(axis=0)))
         return AwayGrasp(None, farthest, (
             f"the skeleton's farthest point lies {farthest * 1e3:.1f} mm from what is left "
             f"({avoid.shape[0]} points across {span * 1e3:.1f} mm); "
             f"a grasp needs {min_clearance * 1e3:.1f} mm after a {end_margin * 1e3:.1f} mm "
             "step back from the skeleton's end"))
+    # The one nearest the step back: a skeleton thinned to a few millimetres between points
+    # may have none within the step (the twin, fossa seed 2004: 16.3 mm at the far end, none
+    # from 12 to 13.3 mm).
     candidates = np.flatnonzero(ok)
-    best = int(candidates[np.argmax(distance[candidates])])
+    want = farthest - end_margin
+    best = int(candidates[np.argmin(np.abs(distance[candidates] - want))])
     return AwayGrasp(np.asarray(points[best], dtype=np.float64), float(distance[best]))

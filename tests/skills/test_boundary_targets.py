@@ -240,3 +240,15 @@ def test_no_grasp_away_without_a_skeleton_or_anything_left(
     choice = grasp_away_from(skeleton, left, end_margin=0.005, min_clearance=0.015)
     assert choice.point is None
     assert choice.reason == reason
+
+
+def test_a_sparse_skeleton_gives_the_point_nearest_the_step_back() -> None:
+    # points 4 mm apart: none lies exactly end_margin nearer than the farthest
+    sparse = SKELETON[::8]
+    left = np.column_stack([np.linspace(-0.03, -0.024, 13), np.zeros(13), np.full(13, 0.1)])
+    choice = grasp_away_from(sparse, left, end_margin=0.003, min_clearance=0.015)
+    assert choice.point is not None
+    distances = np.linalg.norm(sparse[:, None] - left[None], axis=2).min(axis=1)
+    want = distances.max() - 0.003
+    assert abs(choice.clearance - want) == pytest.approx(np.abs(distances - want).min())
+    assert choice.clearance >= 0.015
