@@ -163,7 +163,8 @@ class ApproachParams(BaseModel):
     stay_on_piece: bool = Field(
         default=False,
         description="boundary_start: when the first point jumps, steer to the boundary point "
-                    "nearest the last accepted target, if within max_target_jump")
+                    "nearest the last accepted target, if within max_target_jump; when none "
+                    "shows, keep the last accepted one for up to max_rejected Scenes")
     dissected: DissectedParams | None = Field(
         default=None,
         description="boundary_start: the first point that may still be attached, by the "
@@ -316,6 +317,9 @@ class Approach(Skill[ApproachParams]):
             else:
                 seen = scene_target(scene, self.params.target, avoid, self.params.clearance,
                                     self._boundary(scene))
+            hidden = seen is None and self._hidden_by_the_tool(scene)
+            if hidden:
+                seen = self._target  # as a jumped start: the last accepted one, for a while
             if seen is None:
                 why = "; ".join(scene.errors) or "not in the Scene"
                 if self.params.target == "boundary_start" and self.params.dissected is not None:
@@ -333,6 +337,8 @@ class Approach(Skill[ApproachParams]):
                     return Status.RUNNING
                 self._latched = np.asarray(np.median(np.stack(self._latching), axis=0))
                 target = self._latched
+            elif hidden:
+                target = seen
             else:
                 target = self._accepted(scene, seen, avoid)
         if target is None:
@@ -391,6 +397,19 @@ class Approach(Skill[ApproachParams]):
         if self._scenes.is_new(scene):
             self._rejected += 1
         return None if self._rejected >= self.params.max_rejected else last
+
+    def _hidden_by_the_tool(self, scene: Scene) -> bool:
+        """With ``stay_on_piece``, whether a start that no Scene shows any more is kept: one was
+        accepted, and fewer than ``max_rejected`` new Scenes in a row have shown none. The hook
+        hides the start it steers to, and where only a short stretch of what is left lies clear
+        of the forceps it hides all of it (builtin twin seed 178, ``fossa``: a start accepted,
+        then "none of them a start and 8 mm clear of psm2" 4 s into the approach, pass after
+        pass)."""
+        if not self.params.stay_on_piece or self._target is None:
+            return False
+        if self._scenes.is_new(scene):
+            self._rejected += 1
+        return self._rejected < self.params.max_rejected
 
     def _boundary(self, scene: Scene) -> FloatArray:
         """The boundary points a ``boundary_start`` may lie on: all, or with ``dissected``

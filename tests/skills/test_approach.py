@@ -99,6 +99,33 @@ def test_approach_boundary_start_stays_on_its_piece_when_the_start_jumps() -> No
     assert np.linalg.norm(camera_tip(rig, "psm1") - points[1]) < 6e-4  # the nearest left of it
 
 
+def _start_gone_near_the_hook(t: float, rig: Rig | None) -> Scene:
+    """Within 3 mm of the start the hook hides all the boundary there is (builtin twin seed
+    178, fossa: a short stretch left clear of the forceps)."""
+    scene = make_scene(t, shape="curved", latency=LATENCY)
+    if rig is None or np.linalg.norm(camera_tip(rig, "psm1") - scene.boundary_points[0]) > 0.003:
+        return scene
+    return dataclasses.replace(scene, boundary_points=scene.boundary_points[:0])
+
+
+def test_approach_boundary_start_keeps_a_start_the_hook_hides_for_a_while() -> None:
+    params = {"arm": "psm1", "target": "boundary_start", "along": "+z", "speed": "5 mm/s"}
+    plain = run(rig_with(one_skill_tree("approach", params), LiveScenes(_start_gone_near_the_hook)))
+    assert plain.state is RunState.FAILED
+    assert end_of(plain)["detail"].startswith("no target: boundary_start")
+    kept = run(rig_with(one_skill_tree("approach", {**params, "stay_on_piece": True}),
+                        LiveScenes(_start_gone_near_the_hook)))
+    assert kept.state is RunState.SUCCEEDED, kept.supervisor.reason
+    start = make_scene(0.0, shape="curved").boundary_points[0]
+    assert np.linalg.norm(camera_tip(kept, "psm1") - start) < 6e-4
+    # not for ever: at 2 mm/s the last 3 mm take 15 Scenes, over max_rejected's 10
+    gone = run(rig_with(one_skill_tree("approach", {**params, "stay_on_piece": True,
+                                                    "speed": "2 mm/s"}),
+                        LiveScenes(_start_gone_near_the_hook)))
+    assert gone.state is RunState.FAILED
+    assert end_of(gone)["detail"].startswith("no target: boundary_start")
+
+
 def test_approach_fails_without_a_target() -> None:
     scenes = LiveScenes(lambda t, rig: dataclasses.replace(
         make_scene(t, shape="curved", latency=LATENCY), grasp_point=None,
