@@ -303,8 +303,7 @@ def grasp_away_from(skeleton: npt.ArrayLike, left: npt.ArrayLike, *, end_margin:
         return AwayGrasp(None, math.nan, "nothing left to cut to grasp away from")
     distance = min_distances(points, avoid)
     farthest = float(distance.max())
-    ok = distance >= min_clearance
-    if not np.any(ok) or farthest - end_margin < min_clearance:
+    if farthest - end_margin < min_clearance:
         span = float(np.linalg.norm(avoid.max(axis=0) - avoid.min(axis=0)))
         return AwayGrasp(None, farthest, (
             f"the skeleton's farthest point lies {farthest * 1e3:.1f} mm from what is left "
@@ -314,7 +313,7 @@ def grasp_away_from(skeleton: npt.ArrayLike, left: npt.ArrayLike, *, end_margin:
     # The one nearest the step back: a skeleton thinned to a few millimetres between points
     # may have none within the step (the twin, fossa seed 2004: 16.3 mm at the far end, none
     # from 12 to 13.3 mm).
-    candidates = np.flatnonzero(ok)
+    candidates = np.flatnonzero(distance >= min_clearance)  # the farthest one at least
     want = farthest - end_margin
     best = int(candidates[np.argmin(np.abs(distance[candidates] - want))])
     return AwayGrasp(np.asarray(points[best], dtype=np.float64), float(distance[best]))
