@@ -338,10 +338,17 @@ class SimWorld:
         # runs every control period, so it avoids scanning all constraint rows.
         active = np.asarray(d.eq_active, dtype=bool)
         first = 3 * int(active[: ids[0]].sum())
-        rows = slice(first, first + 3 * len(ids))
-        if not (d.efc_id[rows] == np.repeat(ids, 3)).all():
-            raise RuntimeError("constraint rows are not laid out as expected")
-        return np.asarray(d.efc_force[rows].reshape(-1, 3).sum(axis=0), dtype=np.float64)
+        rows = d.efc_id[first: first + 3 * len(ids)]
+        if rows.shape[0] == 3 * len(ids) and (rows == np.repeat(ids, 3)).all():
+            forces = d.efc_force[first: first + 3 * len(ids)]
+        else:
+            # The rows are the last step's: an equality switched since (a cut or a grasp
+            # between steps, then a read before the next step) moved them. Find them; one that
+            # was off at the last step has no rows and pulled nothing then.
+            found = np.flatnonzero((d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+                                   & np.isin(d.efc_id, ids))
+            forces = d.efc_force[found]
+        return np.asarray(forces.reshape(-1, 3).sum(axis=0), dtype=np.float64)
 
     def grasp_load(self) -> FloatArray:
         """The force (world, N) the grasped tissue exerts on the FBF's jaws; zero when nothing

@@ -195,6 +195,21 @@ def test_measured_cf_is_the_grasped_tissues_pull_on_the_jaws(fresh: SimBackend) 
     assert (fresh.arms["psm2"].measured_cf().value.torque == 0.0).all()  # not modelled
 
 
+def test_the_load_reads_the_last_step_when_an_attachment_was_cut_since(
+        fresh: SimBackend) -> None:
+    """A cut between steps moves the grasp equalities' constraint rows; a read before the next
+    step raised "constraint rows are not laid out as expected" (a probe reading the load each
+    tick on builtin seed 182; ``feel_traction`` lifting at its first tick after a set-up's
+    cuts)."""
+    _grasped_and_pulled(fresh)
+    before = fresh.world.grasp_load()
+    for k in np.flatnonzero(fresh.world.anatomy.firm):  # the neck's equalities come first
+        fresh.world.cut_attachment(int(k))
+    assert fresh.world.grasp_load() == pytest.approx(before)
+    advance(fresh, 0.5)
+    assert np.isfinite(fresh.world.grasp_load()).all()
+
+
 def test_a_freed_sac_pulls_back_with_its_drag_alone(fresh: SimBackend) -> None:
     direction = _grasped_and_pulled(fresh)
     held = -_world_load(fresh) @ direction
