@@ -25,6 +25,15 @@ pulls back with its drag alone. This skill makes that test with the arm's CRTK
    direction felt free and ``then`` names more, it feels along the next one from there, and
    ends. Free only when every direction is.
 
+``lift`` first raises the forceps along ``lift_along`` (the aligned FBF's ``+x``, the surface
+normal) and tugs from there, then lowers it again at the end. The forceps aligned parallel to
+the surface lies on the sac it holds, and in the twin its wrist pinned the sac to the liver
+(1.0-1.3 N of contact on builtin ``fossa`` 183, every attachment cut: the wrist's friction took
+0.2 N of the grasp's 0.3 N), so a freed sac stretched between the jaws and the pinch and read
+"not free" (3.8 mN/mm; 182: 3.3). Raised 5 mm, the contact was gone (oracle 2004: 1.0 N at
+1.5 mm, 0.07 N at 4.5 mm, 0.01 N at 7 mm). A load past ``max_load`` during the lift stops it:
+not free, lowered at once.
+
 Only *free* is evidence. Judged over the whole tug (the twelfth session's rule, 10 mm, its
 rise and slope from the first step on), three of eight freed sacs read not free, rising
 4-13 mN/mm (builtin 136, 149, 153); tugged 16 mm they level off: 136 rose 31 → 124 mN in 6 mm
@@ -96,6 +105,14 @@ class FeelTractionParams(BaseModel):
     step: Length = Field(default=0.002, gt=0, le=0.005, description="tugged between stations")
     steps: int = Field(default=8, ge=3, le=8, description="stations after the start")
     speed: Speed = Field(default=0.002, gt=0, le=0.01)
+    # The forceps aligned parallel to the surface lies on the sac it holds: in the twin its
+    # wrist pinned the freed sac to the liver with 1.0-1.3 N (builtin ``fossa`` 183: 0.2 N of
+    # friction against a 0.3 N grasp load), and the tug read that pinch stretching, not a hold.
+    lift: Length = Field(default=0.0, ge=0, le=0.01,
+                         description="raised along `lift_along` before the tugs, which start "
+                                     "there; lowered again at the end")
+    lift_along: ToolAxis = Field(default="+x", description="the lift's direction, a tool axis "
+                                 "(the aligned forceps' +x is the surface normal)")
     settle: Duration = Field(default=0.3, ge=0, le=5.0,
                              description="wait after arriving before readings count")
     samples: int = Field(default=10, ge=1, le=100,
@@ -181,11 +198,20 @@ class FeelTraction(Skill[FeelTractionParams]):
             self._outcome = standing
             return
         arm = self.arm(p.arm)
-        self._start = arm.measured_cp()
+        self._home = arm.measured_cp()
+        self._lift_direction = tool_axis(self._home.rotation, p.lift_along)
+        # the tugs start from the lifted pose (the home pose without a lift)
+        self._start = Pose(self._home.position + self._lift_direction * p.lift,
+                           self._home.rotation)
         self._axes: list[str] = [p.along, *p.then]
         self._felt: list[str] = []  # what each direction felt free so far said
+        if p.lift > 0:
+            arm.driver.check_target(self._start)
         self._begin(0)
         self._goal = self._start
+        if p.lift > 0:
+            self._phase = "lift"
+            arm.servo_cp(self._goal, max_speed=p.speed)
 
     def _begin(self, index: int) -> None:
         """Start feeling along the ``index``-th direction, from the start pose."""
@@ -240,7 +266,19 @@ class FeelTraction(Skill[FeelTractionParams]):
             # the jaws open after a failed re-grasp, refused only by the workspace).
             return self.fail(f"nothing squeezed between the jaws to feel: {reading.describe()} "
                              f"(at least {p.min_effort:.2f} N·m shows a hold)")
-        if self._phase in ("move", "return"):
+        if self._phase == "lift":
+            lifting = -float(np.asarray(arm.measured_cf_camera().value.force)
+                             @ self._lift_direction)
+            if lifting >= p.max_load:
+                # as at a station: it pulls back this hard, held; lowered at once
+                self._verdict = (False, f"not free: it pulls back {lifting:.3f} N against the "
+                                        f"{p.lift * 1e3:.0f} mm lift (at {p.max_load:.2f} N)")
+                self._write(True, lifting, None, 0.0, along=[f"lift {p.lift_along}"])
+                self._phase = "return"
+                self._goal = self._home
+                arm.servo_cp(self._goal, max_speed=p.speed)
+                return Status.RUNNING
+        if self._phase in ("lift", "move", "return"):
             if self._goal.distance_to(arm.measured_cp()) > p.tolerance:
                 arm.servo_cp(self._goal, max_speed=p.speed)
                 return Status.RUNNING
@@ -324,16 +362,18 @@ class FeelTraction(Skill[FeelTractionParams]):
                 said = "; ".join([*self._felt, said])
         self._verdict = (free, said)
         self._phase = "return"
-        self._goal = self._start
-        arm.servo_cp(self._start, max_speed=p.speed)
+        # to the tugs' start while another direction follows; at the end, home (lowered)
+        self._goal = self._home if last else self._start
+        arm.servo_cp(self._goal, max_speed=p.speed)
         return Status.RUNNING
 
     def _write(self, held: bool | None, rise: float, stiffness: float | None,
-               tug: float) -> None:
+               tug: float, along: list[str] | None = None) -> None:
         """The verdict on the blackboard: the deciding direction's figures."""
         self.blackboard.write(TRACTION_KEY, {
             "free": (held is False) if held is not None else None, "by": "load",
-            "along": self._axes[: self._axis + 1], "rise_n": round(rise, 4),
+            "along": self._axes[: self._axis + 1] if along is None else along,
+            "rise_n": round(rise, 4),
             "stiffness_n_per_m": None if stiffness is None else round(stiffness, 3),
             "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
             "cut": self._cut_count(), "t": self.now()})

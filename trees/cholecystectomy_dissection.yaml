@@ -357,12 +357,15 @@ root:
                           # off pulls back through the slack sac only when the tug goes away
                           # from it (builtin seed 30 at 102 s: felt free along the pull alone,
                           # the neck holding; the view showed it, the rounds went on).
+                          # Lifted 6 mm first: the forceps lying on the sac pinned it to the
+                          # liver (its wrist 1.0-1.3 N on builtin fossa 183), and a freed sac
+                          # stretched between the jaws and the pinch read not free.
                           - timeout:
                               duration: 120 s
                               child:
                                 skill: feel_traction
                                 name: feel_for_attachment
-                                params: {arm: psm2, then: ["+y", "-y"]}
+                                params: {arm: psm2, then: ["+y", "-y"], lift: 6 mm}
                           - condition: separated
                             name: felt_free
                             params: {min_points: 3, frames: 1, dissected: {},

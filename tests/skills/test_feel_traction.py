@@ -279,6 +279,98 @@ def test_open_jaws_feel_nothing_and_nothing_moves() -> None:
     assert TRACTION_KEY not in rig.runtime.blackboard.keys or verdict_or_none(rig) is None
 
 
+PINCH = 0.003  # lifted less than this, the forceps still pins the sac to the liver
+
+
+def pinned_until_lifted(rig: Rig) -> np.ndarray:
+    """A freed sac pinned under the forceps (builtin ``fossa`` 183: its wrist on the sac with
+    1.0-1.3 N): while the forceps stands less than :data:`PINCH` above where it grasped (tool
+    +x), the tug stretches the sac against the pinch, 4 mN/mm past the drag; lifted clear, the
+    drag alone. Returns the lift's direction (base frame)."""
+    arm = rig.arms["psm2"]
+    start = arm.true_cp()
+    axis = start.rotation @ np.array([0.0, 0.0, -1.0])
+    up = start.rotation @ np.array([1.0, 0.0, 0.0])
+
+    def load(pose: Pose) -> Wrench:
+        d = float((pose.position - start.position) @ axis)
+        lifted = float((pose.position - start.position) @ up)
+        pinch = 4.0 * max(d - STEP, 0.0) if lifted < PINCH else 0.0
+        return Wrench(-(drag(d) + pinch) * axis, np.zeros(3))
+
+    arm.load = load
+    return np.asarray(up)
+
+
+def highest_lift(rig: Rig, start: np.ndarray, up_camera: np.ndarray) -> float:
+    to_camera = RIG_REGISTRATIONS["psm2"].inverse()
+    return max(float((to_camera.apply(goal.position) - start) @ up_camera)
+               for goal in rig.arms["psm2"].servo_goals)
+
+
+def test_a_freed_sac_pinned_under_the_forceps_reads_not_free_unless_lifted_first() -> None:
+    pinned = feeling(drag)
+    pinned_until_lifted(pinned)
+    run(pinned)
+    assert pinned.state is RunState.FAILED
+    assert end_of(pinned)["detail"].startswith("not free")
+
+    rig = feeling(drag, {**FEEL, "lift": "6 mm"})
+    up = pinned_until_lifted(rig)
+    up_camera = RIG_REGISTRATIONS["psm2"].inverse().rotation @ up
+    start = camera_tip(rig, "psm2")
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    assert verdict(rig)["free"] is True
+    assert highest_lift(rig, start, up_camera) == pytest.approx(0.006, abs=1e-6)
+    # the tugs ran from the lifted pose, and the forceps ends lowered where it started
+    assert abs(deepest_tug(rig, start) - float(np.hypot(0.016, 0.006))) < 1e-6
+    assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
+
+
+def test_a_lift_that_pulls_back_past_max_load_stops_and_lowers_at_once() -> None:
+    rig = feeling(drag, {**FEEL, "lift": "6 mm"})
+    arm = rig.arms["psm2"]
+    home = arm.true_cp()
+    up = home.rotation @ np.array([1.0, 0.0, 0.0])
+    # a taut link under the forceps: 0.1 N per mm of lift, pulling it back down
+    arm.load = lambda pose: Wrench(-100.0 * float((pose.position - home.position) @ up) * up,
+                                   np.zeros(3))
+    up_camera = RIG_REGISTRATIONS["psm2"].inverse().rotation @ up
+    start = camera_tip(rig, "psm2")
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("not free: it pulls back 0.4")
+    felt = verdict(rig)
+    assert felt["free"] is False
+    assert felt["along"] == ["lift +x"]
+    assert 0.004 <= highest_lift(rig, start, up_camera) < 0.006  # stopped at 0.4 N, not 6 mm
+    assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
+
+
+def test_a_lift_the_workspace_refuses_moves_nothing() -> None:
+    standing = rig_with(one_skill_tree("feel_traction", FEEL))  # where the forceps stands
+    up = standing.arms["psm2"].true_cp().rotation @ np.array([1.0, 0.0, 0.0])
+    up_camera = RIG_REGISTRATIONS["psm2"].inverse().rotation @ up
+    start = camera_tip(standing, "psm2")
+    lifted = start + 0.006 * up_camera
+    # an envelope that takes the forceps where it stands and not 6 mm up
+    bound = 0.5 * (start + lifted)
+    low = np.where(up_camera > 0, -0.2, bound)
+    high = np.where(up_camera > 0, bound, 0.2)
+    free_axes = np.abs(up_camera) < 1e-9
+    low, high = np.where(free_axes, -0.2, low), np.where(free_axes, 0.2, high)
+    rig = rig_with(one_skill_tree("feel_traction", {**FEEL, "lift": "6 mm"}),
+                   motion_limits=MotionLimits(workspace=WorkspaceEnvelope(
+                       min_xyz=tuple(low), max_xyz=tuple(high))))
+    rig.arms["psm2"].jaw.holding_tissue = True
+    tissue(rig, drag)
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert "outside the workspace envelope" in end_of(rig)["detail"]
+    assert rig.arms["psm2"].servo_goals == []
+
+
 def verdict_or_none(rig: Rig) -> object:
     return rig.runtime.blackboard.read(TRACTION_KEY)
 

@@ -23,6 +23,12 @@ FEEL = {"arm": "psm2", "along": "-x", "speed": "5 mm/s"}
 FEEL3 = {**FEEL, "then": ["+y", "-y"]}
 
 
+#: As the main tree lifts before it tugs (6 mm off the liver); the set-up's forceps points
+#: down, so up is its tool -z.
+LIFTED = {**FEEL3, "lift": "6 mm", "lift_along": "-z"}
+AS_FELT = pytest.mark.parametrize("params", [FEEL3, LIFTED], ids=["on_the_liver", "lifted"])
+
+
 def feel_tree(params: dict[str, object] = FEEL3) -> str:
     leaf = {"skill": "feel_traction", "name": "under_test", "params": params}
     return json.dumps({"name": "t", "version": 1,
@@ -54,25 +60,30 @@ def felt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, keep: set[int] | None,
     return {"outcome": run.outcome, **end}
 
 
-def test_a_freed_sac_is_felt_free(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    end = felt(tmp_path, monkeypatch, keep=set())
+@AS_FELT
+def test_a_freed_sac_is_felt_free(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                  params: dict[str, object]) -> None:
+    end = felt(tmp_path, monkeypatch, keep=set(), params=params)
     assert end["outcome"] == "succeeded", end
     assert str(end["detail"]).startswith("free: nothing pulls back along -x"), end
     assert "along +y" in str(end["detail"])
     assert "along -y" in str(end["detail"])
 
 
-def test_a_sac_held_by_one_link_is_felt_held(tmp_path: Path,
-                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    end = felt(tmp_path, monkeypatch, keep={5})  # the interface's middle, on a slack link
+@AS_FELT
+def test_a_sac_held_by_one_link_is_felt_held(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                             params: dict[str, object]) -> None:
+    # the interface's middle, on a slack link
+    end = felt(tmp_path, monkeypatch, keep={5}, params=params)
     assert end["outcome"] == "failed", end
     assert str(end["detail"]).startswith("not free along -x: it pulls back more"), end
 
 
+@AS_FELT
 @pytest.mark.parametrize("seed", [4, 6])
 def test_the_firm_neck_alone_is_felt_not_free(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                              seed: int) -> None:
-    end = felt(tmp_path, monkeypatch, keep=None, seed=seed)
+                                              seed: int, params: dict[str, object]) -> None:
+    end = felt(tmp_path, monkeypatch, keep=None, seed=seed, params=params)
     assert end["outcome"] == "failed", end
     assert str(end["detail"]).startswith("not free along "), end
 
