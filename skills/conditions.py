@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from executive.conditions import Condition, ConditionResult
 from executive.runtime import Runtime
@@ -135,7 +135,17 @@ class SeparatedParams(_Params):
     dissected: DissectedParams | None = Field(
         default=None,
         description="decide by the dissection map where the tree has one (skills.dissection_map)")
+    confirm_by_feel: bool = Field(
+        default=False,
+        description="with `traction_key`: what the view shows counts only once this sac has "
+                    "been felt free (a load verdict since the last cut)")
     max_age: Duration = Field(default=DEFAULT_MAX_SCENE_AGE, gt=0)
+
+    @model_validator(mode="after")
+    def _feel_needs_its_key(self) -> SeparatedParams:
+        if self.confirm_by_feel and self.traction_key is None:
+            raise ValueError("confirm_by_feel needs traction_key: where the feel's verdict is")
+        return self
 
 
 class Separated(Condition[SeparatedParams]):
@@ -239,7 +249,20 @@ class Separated(Condition[SeparatedParams]):
                           uncut_unseen=evidence.unseen, uncut_covered=evidence.covered,
                           boundary_in_place=evidence.in_place)
         if self._count >= self.params.frames:
-            return ConditionResult(True, values=values)
+            # With confirm_by_feel the view is not enough: an attachment whose strand
+            # perception never shows can hold where the map's points are seen bare (builtin
+            # strand 189 and 190, held out in the seventeenth session: seen separated, the firm
+            # neck holding 50 mm from the jaws; 189's feel had just read it held at 0.41 N).
+            # A free feel of this sac (since the last cut) confirms it.
+            current = tug is not None and (
+                dissection is None or tug.get("cut") == int(dissection.cut.shape[0]))
+            if (not self.params.confirm_by_feel
+                    or (felt and current and tug is not None and tug.get("free") is True)):
+                return ConditionResult(True, values=values)
+            values["felt"] = tug.get("free") if current and tug is not None else None
+            return ConditionResult(
+                False, "seen separated, not felt free since the last cut"
+                + (" (felt not free)" if values["felt"] is False else ""), values)
         if cut_off and not excused:
             return ConditionResult(
                 False, f"the gallbladder runs out of the image ({cut_off} px at its edge): "

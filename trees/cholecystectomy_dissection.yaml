@@ -125,9 +125,12 @@ root:
               # By the dissection map: the free edge still lies beside the liver after the
               # last cut (seed 28: 120-270 boundary points for 100 s), so "no boundary" never
               # came; the map asks whether anything that may be attached is left.
+              # And felt free: the view alone was fooled by a neck held out of its sight
+              # (builtin 189, 190: "separated" with the firm neck holding).
               until:
                 condition: separated
-                params: {min_points: 3, frames: 3, dissected: {}, traction_key: traction}
+                params: {min_points: 3, frames: 3, dissected: {}, traction_key: traction,
+                         confirm_by_feel: true}
               # Passes that find nothing left to cut end at once; the count bounds the looks
               # as well as the rounds (seed 46 was seen separated at pass 15 of 15; seed 83,
               # separated in the twin, had 2 of its 3 confirming looks when pass 25 of 25 ended).
@@ -331,11 +334,13 @@ root:
                                 params: {max_age: 300 ms, min_points: 0, new: true}
                           - condition: separated
                             name: boundary_gone
-                            params: {min_points: 3, frames: 1, dissected: {}}
-                    # Nothing that may be attached shows, yet the liver is not seen bare where
-                    # the boundary was: the sac may lie over it, freed or held by a strand with
-                    # slack (builtin seeds 133, 136, 143, 145: every attachment cut, never
-                    # called separated). Feel it: tug the held sac and read the forceps' load
+                            params: {min_points: 3, frames: 1, dissected: {},
+                                     traction_key: traction, confirm_by_feel: true}
+                    # Nothing that may be attached shows, and the view cannot confirm it: the
+                    # liver is not seen bare where the boundary was (the sac may lie over it,
+                    # freed or held by a strand with slack: builtin seeds 133, 136, 143, 145,
+                    # every attachment cut, never called separated), or it is and no feel has
+                    # confirmed it (a neck held out of sight: builtin 189, 190). Feel it: tug the held sac and read the forceps' load
                     # (skills/feel_traction.py); nothing pulling back is separation, where the
                     # map still shows nothing attached. A held verdict is not felt again until
                     # more has been cut. No tug to *look* under the sac (skills/expose_map.py):

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from executive.supervisor import RunState
 from executive.testing import Rig, make_scene
@@ -21,6 +22,7 @@ from skills.conditions import (
     SeparatedParams,
 )
 from skills.dissection_map import DISSECTION_KEY, DissectionMap
+from skills.traction_check import TRACTION_KEY
 from tests.skills.kit import (
     LATENCY,
     LiveScenes,
@@ -288,6 +290,44 @@ def test_separated_by_the_map_while_the_free_edge_still_lies_beside_the_liver() 
         assert not by_scene.check(rig.runtime).ok  # 31 boundary points: the Scene rule waits
     assert results == [False, True]
     assert by_map.check(rig.runtime).values["uncut_covered"] == 0
+
+
+def test_confirmed_by_feel_what_the_map_shows_separated_waits_for_a_free_feel() -> None:
+    """Builtin strand 189 and 190 (seventeenth session): every map point seen bare, nothing
+    attached showing, and the firm neck holding 50 mm from the jaws, out of sight; 189's feel
+    had just read it held (0.41 N). Seen is not enough: felt free since the last cut is."""
+    tissue = Tissue()
+    tissue.freed = True
+    dissection = DissectionMap(BOUNDARY, cut=BOUNDARY[:16])
+    rig = serving(tissue, dissection)
+    confirmed = Separated(SeparatedParams(  # type: ignore[arg-type]
+        min_points=5, frames=1, dissected={}, traction_key=TRACTION_KEY, confirm_by_feel=True))
+    by_sight = Separated(SeparatedParams(min_points=5, frames=1, dissected={}))  # type: ignore[arg-type]
+    assert by_sight.check(rig.runtime).ok
+
+    def felt(free: bool, cut: int) -> None:
+        rig.runtime.blackboard.write(TRACTION_KEY, {"free": free, "by": "load", "cut": cut},
+                                     client="test")
+
+    rig.runtime.blackboard.declare(TRACTION_KEY)
+    unfelt = confirmed.check(rig.runtime)
+    assert not unfelt.ok
+    assert unfelt.reason == "seen separated, not felt free since the last cut"
+    felt(False, cut=16)
+    held = confirmed.check(rig.runtime)
+    assert not held.ok
+    assert held.reason.endswith("(felt not free)")
+    felt(True, cut=15)  # felt free, but energy has gone somewhere new since
+    next_scene(rig)
+    assert not confirmed.check(rig.runtime).ok
+    felt(True, cut=16)
+    next_scene(rig)
+    assert confirmed.check(rig.runtime).ok
+
+
+def test_confirm_by_feel_needs_the_key_of_the_feel() -> None:
+    with pytest.raises(ValidationError, match="confirm_by_feel needs traction_key"):
+        SeparatedParams(confirm_by_feel=True)
 
 
 def test_the_map_does_not_separate_while_an_instrument_hides_an_uncut_stretch() -> None:

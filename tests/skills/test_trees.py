@@ -167,6 +167,10 @@ def test_cholecystectomy_dissection_runs_to_separation_and_retracts() -> None:
     assert ends["retract_hook"]["reason"] == "succeeded"
     assert ends["lift_gallbladder"]["reason"] == "succeeded"
     assert rig.named("round.start")
+    # seen separated, and felt free before the run ends (the view alone was fooled twice)
+    assert ends["feel_for_attachment"]["reason"] == "succeeded"
+    assert ends["feel_for_attachment"]["detail"].startswith("free")
+    assert ends["feel_for_attachment"]["t"] <= ends["retract_hook"]["t"]
 
 
 
