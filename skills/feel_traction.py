@@ -32,7 +32,9 @@ the surface lies on the sac it holds, and in the twin its wrist pinned the sac t
 0.2 N of the grasp's 0.3 N), so a freed sac stretched between the jaws and the pinch and read
 "not free" (3.8 mN/mm; 182: 3.3). Raised 5 mm, the contact was gone (oracle 2004: 1.0 N at
 1.5 mm, 0.07 N at 4.5 mm, 0.01 N at 7 mm). A load past ``max_load`` during the lift stops it:
-not free, lowered at once.
+not free, lowered at once. That cap, ``lift_max_load`` (0.8 N), is not ``max_load``: the lift
+carries part of the sac's weight (0.29 N in the twin), which the tugs across the liver do not,
+and a freed sac read 0.41 N 3.6 mm into the lift (builtin ``fossa`` 191).
 
 Only *free* is evidence. Judged over the whole tug (the twelfth session's rule, 10 mm, its
 rise and slope from the first step on), three of eight freed sacs read not free, rising
@@ -113,6 +115,12 @@ class FeelTractionParams(BaseModel):
                                      "there; lowered again at the end")
     lift_along: ToolAxis = Field(default="+x", description="the lift's direction, a tool axis "
                                  "(the aligned forceps' +x is the surface normal)")
+    # The lift carries part of the sac's weight (the twin's is 0.29 N) where the tugs, across
+    # the liver, carry none: a freed sac read 0.41 N 3.6 mm into a lift (builtin fossa 191).
+    lift_max_load: float = Field(
+        default=0.8, gt=0, le=1.0,
+        description="N against the lift: stop it there, not free (under the twin grasp's 1.2 N "
+                    "tear)")
     settle: Duration = Field(default=0.3, ge=0, le=5.0,
                              description="wait after arriving before readings count")
     samples: int = Field(default=10, ge=1, le=100,
@@ -269,10 +277,10 @@ class FeelTraction(Skill[FeelTractionParams]):
         if self._phase == "lift":
             lifting = -float(np.asarray(arm.measured_cf_camera().value.force)
                              @ self._lift_direction)
-            if lifting >= p.max_load:
+            if lifting >= p.lift_max_load:
                 # as at a station: it pulls back this hard, held; lowered at once
                 self._verdict = (False, f"not free: it pulls back {lifting:.3f} N against the "
-                                        f"{p.lift * 1e3:.0f} mm lift (at {p.max_load:.2f} N)")
+                                        f"{p.lift * 1e3:.0f} mm lift (at {p.lift_max_load:.2f} N)")
                 self._write(True, lifting, None, 0.0, along=[f"lift {p.lift_along}"])
                 self._phase = "return"
                 self._goal = self._home

@@ -186,7 +186,8 @@ def test_a_tug_the_workspace_ends_before_its_tail_is_not_judged() -> None:
     assert verdict(rig)["free"] is None
 
 
-@pytest.mark.parametrize("unsafe", [{"step": 0.006}, {"steps": 9}, {"max_load": 1.5}])
+@pytest.mark.parametrize("unsafe", [{"step": 0.006}, {"steps": 9}, {"max_load": 1.5},
+                                    {"lift": 0.011}, {"lift_max_load": 1.5}])
 def test_the_tug_caps_are_bounded(unsafe: dict[str, float]) -> None:
     """DESIGN §8.6: at most 5 mm a step, 40 mm in all, and a load cap under the tear force."""
     with pytest.raises(ValidationError):
@@ -328,23 +329,23 @@ def test_a_freed_sac_pinned_under_the_forceps_reads_not_free_unless_lifted_first
     assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
 
 
-def test_a_lift_that_pulls_back_past_max_load_stops_and_lowers_at_once() -> None:
+def test_a_lift_that_pulls_back_past_lift_max_load_stops_and_lowers_at_once() -> None:
     rig = feeling(drag, {**FEEL, "lift": "6 mm"})
     arm = rig.arms["psm2"]
     home = arm.true_cp()
     up = home.rotation @ np.array([1.0, 0.0, 0.0])
-    # a taut link under the forceps: 0.1 N per mm of lift, pulling it back down
-    arm.load = lambda pose: Wrench(-100.0 * float((pose.position - home.position) @ up) * up,
+    # a taut link under the forceps: 0.2 N per mm of lift, pulling it back down
+    arm.load = lambda pose: Wrench(-200.0 * float((pose.position - home.position) @ up) * up,
                                    np.zeros(3))
     up_camera = RIG_REGISTRATIONS["psm2"].inverse().rotation @ up
     start = camera_tip(rig, "psm2")
     run(rig)
     assert rig.state is RunState.FAILED
-    assert end_of(rig)["detail"].startswith("not free: it pulls back 0.4")
+    assert end_of(rig)["detail"].startswith("not free: it pulls back 0.8")
     felt = verdict(rig)
     assert felt["free"] is False
     assert felt["along"] == ["lift +x"]
-    assert 0.004 <= highest_lift(rig, start, up_camera) < 0.006  # stopped at 0.4 N, not 6 mm
+    assert 0.004 <= highest_lift(rig, start, up_camera) < 0.006  # stopped at 0.8 N, not 6 mm
     assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
 
 
