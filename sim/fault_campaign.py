@@ -728,7 +728,9 @@ class RunResult:
 @dataclass(frozen=True)
 class CampaignSettings:
     backend: str = "fake"
-    max_duration: float | None = None  # default: 120 s fake, 3 s sim, 5 s sim energy scenario
+    # default: 240 s fake (a clean run ends on its free feel at 126.5 s), 3 s sim, 5 s sim
+    # energy scenario
+    max_duration: float | None = None
     latest_fault: float | None = None  # default: 45 s fake, 1.5 s sim, 1 s after energy-on
     tree: Path = TREE  # the dissection scenario's tree
     keep: Path | None = None  # keep every run's directory under here
@@ -747,7 +749,7 @@ def _config(settings: CampaignSettings, scenario: str = "dissection") -> RunConf
         zero = (0.0, 0.0, 0.0)  # the scripted Scenes track each tool's control point
         return RunConfig.model_validate({
             "backend": {"type": "fake"}, "autonomy": "full",
-            "max_duration": settings.max_duration or 120.0,
+            "max_duration": settings.max_duration or 240.0,
             "arms": {"psm1": {"tool": "pch", "anchor_offset": zero},
                      "psm2": {"tool": "fbf", "anchor_offset": zero}},
         })
