@@ -30,11 +30,12 @@ normal) and tugs from there, then lowers it again at the end. The forceps aligne
 the surface lies on the sac it holds, and in the twin its wrist pinned the sac to the liver
 (1.0-1.3 N of contact on builtin ``fossa`` 183, every attachment cut: the wrist's friction took
 0.2 N of the grasp's 0.3 N), so a freed sac stretched between the jaws and the pinch and read
-"not free" (3.8 mN/mm; 182: 3.3). Raised 5 mm, the contact was gone (oracle 2004: 1.0 N at
-1.5 mm, 0.07 N at 4.5 mm, 0.01 N at 7 mm). A load past ``max_load`` during the lift stops it:
-not free, lowered at once. That cap, ``lift_max_load`` (0.8 N), is not ``max_load``: the lift
-carries part of the sac's weight (0.29 N in the twin), which the tugs across the liver do not,
-and a freed sac read 0.41 N 3.6 mm into the lift (builtin ``fossa`` 191).
+"not free" (3.8 mN/mm; 182: 3.3). Raised, the contact goes (oracle 2004's final retract:
+1.0 N with the jaws 1.5 mm above the liver, 0.07 N at 4.5 mm, 0.01 N at 7 mm). A load past
+``lift_max_load`` (0.8 N) during the lift stops it: not free, lowered at once. That cap is not
+``max_load``: the lift carries part of the sac's weight (0.29 N in the twin), which the tugs
+across the liver do not, and a freed sac read 0.41 N 3.6 mm into the lift (builtin ``fossa``
+191). Every ending goes back to where the skill started, lowered, first.
 
 Only *free* is evidence. Judged over the whole tug (the twelfth session's rule, 10 mm, its
 rise and slope from the first step on), three of eight freed sacs read not free, rising
@@ -295,12 +296,14 @@ class FeelTraction(Skill[FeelTractionParams]):
                 free, said = self._verdict
                 if free and self._axis + 1 < len(self._axes):
                     self._felt.append(said)
+                    following = self._axis + 1
                     try:
-                        self._begin(self._axis + 1)
+                        self._begin(following)
                     except TargetRefused as refused:
-                        return self._finish(None, 0.0, None, [], f"the tug along "
-                                            f"{self._axes[self._axis + 1]} was refused "
-                                            f"({refused})")
+                        # (_begin has moved the index on: the message read past the list's
+                        # end and faulted the run before this session's test)
+                        return self._finish(arm, f"the tug along {self._axes[following]} "
+                                                 f"was refused ({refused})")
                     return Status.RUNNING
                 return self.succeed(said) if free else self.fail(said)
             self._phase = "settle"
@@ -386,9 +389,15 @@ class FeelTraction(Skill[FeelTractionParams]):
             "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
             "cut": self._cut_count(), "t": self.now()})
 
-    def _finish(self, held: bool | None, rise: float, stiffness: float | None,
-                loads: list[float], note: str) -> Status:
-        """End at once, back at the start: a later direction could not be felt."""
-        self._loads = loads
-        self._write(held, rise, stiffness, 0.0)
-        return self.fail(f"traction not felt: {note}")
+    def _finish(self, arm: ArmHandle, note: str) -> Status:
+        """A later direction could not be felt: no verdict, and back home (lowered) first."""
+        said = f"traction not felt: {note}"
+        self._loads = []
+        self._write(None, 0.0, None, 0.0)
+        self._verdict = (False, said)
+        self._phase = "return"  # _begin had set "settle" before it refused
+        self._goal = self._home
+        if self._goal.distance_to(arm.measured_cp()) <= self.params.tolerance:
+            return self.fail(said)
+        arm.servo_cp(self._goal, max_speed=self.params.speed)
+        return Status.RUNNING  # "return": at home the verdict (not free) ends it

@@ -372,6 +372,20 @@ def test_a_lift_the_workspace_refuses_moves_nothing() -> None:
     assert rig.arms["psm2"].servo_goals == []
 
 
+def test_a_later_direction_the_workspace_refuses_ends_unfelt_and_lowered() -> None:
+    """Felt free along the pull from the lift, then +y refused at its first station: no
+    verdict, and the forceps goes back down to where it started before the skill ends."""
+    limits = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.06, -0.06, 0.0),
+                                                      max_xyz=(0.06, 0.001, 0.16)))
+    rig = feeling(drag, {**FEEL, "lift": "6 mm", "then": ["+y"]}, motion_limits=limits)
+    start = camera_tip(rig, "psm2")  # (-10, 0, 95) mm; tool +y is camera +y in the rig
+    run(rig)
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].startswith("traction not felt: the tug along +y was refused")
+    assert verdict(rig)["free"] is None
+    assert float(np.linalg.norm(camera_tip(rig, "psm2") - start)) < 3e-4
+
+
 def verdict_or_none(rig: Rig) -> object:
     return rig.runtime.blackboard.read(TRACTION_KEY)
 
