@@ -340,8 +340,9 @@ root:
                     # liver is not seen bare where the boundary was (the sac may lie over it,
                     # freed or held by a strand with slack: builtin seeds 133, 136, 143, 145,
                     # every attachment cut, never called separated), or it is and no feel has
-                    # confirmed it (a neck held out of sight: builtin 189, 190). Feel it: tug the held sac and read the forceps' load
-                    # (skills/feel_traction.py); nothing pulling back is separation, where the
+                    # confirmed it (a neck held out of sight: builtin 189, 190). Feel it: tug
+                    # the held sac and read the forceps' load (skills/feel_traction.py);
+                    # nothing pulling back is separation, where the
                     # map still shows nothing attached. A held verdict is not felt again until
                     # more has been cut. No tug to *look* under the sac (skills/expose_map.py):
                     # a tug moves a freed sac off the map and one held by a slack strand too,
