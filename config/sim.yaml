@@ -43,7 +43,7 @@ cut:
   burn_cell: "0.2 mm"
   power_cut: 30.0                 # W
   power_coag: 30.0                # W
-  liver_bed: strand               # or fossa: bed over all the liver a freed vertex has left (docs/sim.md)
+  liver_bed: fossa                # bed over all the liver a freed vertex has left; or strand (docs/sim.md)
 esu:
   keep_alive_timeout: "200 ms"
 arms:

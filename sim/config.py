@@ -115,12 +115,14 @@ class CutConfig(_Model):
     burn_cell: Length = 0.0002
     power_cut: float = Field(30.0, gt=0, description="W")
     power_coag: float = Field(30.0, gt=0, description="W")
-    #: where a cut attachment shows liver bed: ``strand`` a disc at the strand's midpoint when
-    #: it was cut; ``fossa`` over all the liver its vertex has left since rest, following the
-    #: freed edge (``SimWorld.expose_bed``; docs/sim.md). ``fossa`` is the more faithful and
-    #: is not the default yet: the shipped segmentation network, trained on discs, finds
-    #: 0.63–0.96 of its bed (docs/status.md, fourteenth session).
-    liver_bed: Literal["strand", "fossa"] = "strand"
+    #: where a cut attachment shows liver bed: ``fossa`` over all the liver its vertex has left
+    #: since rest, following the freed edge (``SimWorld.expose_bed``; docs/sim.md); ``strand``
+    #: a disc at the strand's midpoint when it was cut. ``fossa`` is the default since the
+    #: eighteenth session: it is the more faithful, and the main tree separated more held-out
+    #: seeds on it (docs/status.md). Each has its own builtin segmentation weights
+    #: (``perception/weights/seg_unet.pt`` fossa, ``seg_unet_strand.pt`` strand, selected by
+    #: ``config/perception_strand.yaml``); the sim backend refuses the other twin's.
+    liver_bed: Literal["strand", "fossa"] = "fossa"
 
 
 class EsuConfig(_Model):

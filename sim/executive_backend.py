@@ -44,6 +44,7 @@ Twin-specific perception defaults, and why:
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -198,10 +199,44 @@ def load_sim_config(options: SimBackendOptions) -> SimConfig:
     return config
 
 
+def check_segmentation_weights(settings: PerceptionConfig, twin: SimConfig,
+                               source: str | Path = "sim backend options") -> None:
+    """Refuse builtin segmentation weights trained on another kind of liver bed.
+
+    The twin's two bed models (``cut.liver_bed``) look different where the gallbladder has been
+    freed, and weights trained on one read the other's bed as liver beside a freed edge, that
+    is as boundary still to cut (the strand weights found 0.63 of the fossa bed on seed 5,
+    docs/status.md fourteenth session). A run on mismatched weights would be measured on
+    perception's mistakes, so it does not start. Weights whose metadata names no twin
+    (``training.twin.liver_bed``: a user's own, or ones trained elsewhere) are not checked.
+    """
+    if settings.segmentation.type != "builtin":
+        return
+    from perception.segmentation import BUILTIN_WEIGHTS
+
+    named = settings.segmentation.options.get("weights")
+    weights = Path(named) if named is not None else BUILTIN_WEIGHTS
+    meta = weights.with_suffix(".json")
+    if not meta.exists():
+        return  # the segmentation backend's own load reports missing files
+    raw = json.loads(meta.read_text())
+    trained_on = ((raw.get("training") or {}).get("twin") or {}).get("liver_bed")
+    if trained_on is not None and trained_on != twin.cut.liver_bed:
+        raise ValueError(
+            f"{source}: segmentation.options.weights: {weights} was trained on the twin with "
+            f"cut.liver_bed: {trained_on}, and this twin's is {twin.cut.liver_bed} ({meta}); "
+            f"select weights trained on it (perception/weights/seg_unet.pt for fossa, "
+            f"config/perception_strand.yaml for strand) or train them (surgex train seg)")
+
+
 def create(options: Mapping[str, Any], seed: int) -> SimRunBackend:
     parsed = SimBackendOptions.model_validate(dict(options))
     settings = perception_config(parsed, seed)  # validated before the twin is built
-    twin = create_twin(load_sim_config(parsed), seed)
+    sim_config = load_sim_config(parsed)
+    if settings is not None:
+        check_segmentation_weights(settings, sim_config,
+                                   parsed.perception_config or "sim backend options")
+    twin = create_twin(sim_config, seed)
     service = None
     if settings is not None:
         try:

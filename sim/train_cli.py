@@ -222,6 +222,9 @@ def train_segmentation(
         render_from=lambda source, seeds, count: render_dataset(source, seeds, count),
         task_frame=task_frame,
         concatenate=SegmentationDataset.concatenate,
+        # the sim backend refuses weights trained on another liver bed (check_segmentation_weights)
+        provenance={"twin": {"config": "config/sim.yaml",
+                             "liver_bed": _twin_config(None).cut.liver_bed}},
     )
     return train_on_twin(spec, frames, epochs, out, validation_frames, frames_per_scene, cache,
                          max_minutes, max_steps, log, task)

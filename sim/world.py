@@ -448,7 +448,7 @@ class SimWorld:
         moving edge is most of a round's boundary RMSE (builtin seed 30's first round: 4.2 mm
         pooled, 0.5 mm per Scene; docs/sim.md and docs/status.md say what ``fossa`` did).
 
-        Only with ``cut.liver_bed: fossa`` (with ``strand``, the default, a patch stays the disc
+        Only with ``cut.liver_bed: fossa``, the default (with ``strand`` a patch stays the disc
         placed at its cut). Called before each render (``SimCamera.capture``, the twin's only
         renderer); it moves geoms that nothing collides with, so it never changes the physics.
         """

@@ -184,6 +184,8 @@ def test_training_smoke_through_the_cli(tmp_path: Path) -> None:
     assert meta["training"]["steps"] == 1
     assert meta["training"]["frames"] == 2
     assert set(meta["training"]["validation_iou"]) >= set(TISSUE_CLASSES)
+    # the twin it was trained on, which the sim backend checks the weights against
+    assert meta["training"]["twin"]["liver_bed"] == "fossa"
     image = np.zeros((512, 640, 3), dtype=np.uint8)
     result = BuiltinSegmentation(out, device="cpu").segment(StereoFrame(image, image, 0.0, 1))
     assert result.ok
