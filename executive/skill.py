@@ -36,12 +36,14 @@ import enum
 from collections.abc import Mapping
 from typing import Any, ClassVar, Generic, TypeVar
 
+import numpy as np
+import numpy.typing as npt
 import py_trees
 from py_trees.common import Status
 from pydantic import BaseModel, ValidationError
 
 from executive.devices.interfaces import EnergyMode
-from executive.errors import CommandInhibited, SafetyRefusal
+from executive.errors import CommandInhibited, SafetyRefusal, TargetRefused
 from executive.geometry import Pose
 from executive.runtime import Runtime
 from perception.scene import Scene
@@ -63,6 +65,10 @@ class NoParams(BaseModel):
 
 class SkillNotSetUp(RuntimeError):
     """A skill ticked before ``setup(runtime=…)``."""
+
+
+def _mm(xyz: npt.ArrayLike) -> str:
+    return "(" + ", ".join(f"{v * 1e3:.1f}" for v in np.asarray(xyz, dtype=np.float64)) + ")"
 
 
 class ArmHandle:
@@ -109,6 +115,29 @@ class ArmHandle:
         correction = self.correction
         goal = target if correction is None else correction.command_for(target)
         return self.servo_cp(goal, max_speed=max_speed)
+
+    def check_target(self, goal: Pose) -> None:
+        """Refuse a kinematic ``goal`` (camera frame) outside the workspace envelope, or one
+        that puts the *true* tool point outside it.
+
+        The driver checks the kinematic goal (DESIGN §8.4); the workspace guard
+        (``in_workspace``) checks the visually corrected tip, which lies a bias (3 mm in the
+        twin) away. A relative move commanded in kinematics alone (``retract``, the pulls and
+        tugs) was admitted by the first and tripped the second on the way: builtin twin seed
+        198 (eighteenth session), a 10 mm lift of the forceps ended the run at the envelope's
+        near plane. Raises :class:`~executive.errors.TargetRefused`.
+        """
+        self._driver.check_target(goal)
+        correction = self.correction
+        if correction is None:
+            return
+        true = np.asarray(correction.true_at(goal).position, dtype=np.float64)
+        envelope = self._driver.limits.workspace
+        if not envelope.contains(true):
+            raise TargetRefused(
+                f"{self._name}: target {_mm(goal.position)} mm puts the tool point at "
+                f"{_mm(true)} mm (kinematics + estimated bias), outside the workspace envelope "
+                f"{_mm(envelope.min_xyz)}..{_mm(envelope.max_xyz)} mm (camera frame)")
 
     def measured_cp(self) -> Pose:
         """Kinematic tool pose in the camera frame."""

@@ -426,6 +426,11 @@ class VisualCorrection:
         return measured.with_position(
             measured.position + self._bias(measured.rotation))
 
+    def true_at(self, goal: Pose) -> Pose:
+        """Where the true tool point stands when kinematics reach ``goal`` (the inverse of
+        :meth:`command_for`): the goal plus the bias turned as the tool will stand there."""
+        return goal.with_position(goal.position + self._bias(goal.rotation))
+
     def command_for(self, target: Pose) -> Pose:
         """The kinematic goal that brings the true tool point to ``target`` (a tool-frame
         bias turned as the tool will stand there: the goal's rotation is the target's)."""

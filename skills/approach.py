@@ -347,7 +347,11 @@ class Approach(Skill[ApproachParams]):
                 f"{self.params.max_target_jump * 1e3:.1f} mm in {self._rejected} consecutive "
                 "Scenes (occluded or split mask?)")
         goal = target + self._direction * self._offset
-        arm.driver.check_target(Pose(goal, self._rotation))  # refuse at once, not on arrival
+        # refuse at once, not on arrival: the kinematic goal servo_to will command (the true
+        # goal less the estimated bias) and the true one, as the driver and the guard see them
+        true_goal = Pose(goal, self._rotation)
+        correction = arm.correction
+        arm.check_target(true_goal if correction is None else correction.command_for(true_goal))
         tip = arm.true_pose().position
         if lost is not None:
             blind = self._blind_problem(arm, tip, goal)

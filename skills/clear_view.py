@@ -183,7 +183,7 @@ class ClearView(Skill[ClearViewParams]):
                 continue
             goal = Pose(start.position + offset, start.rotation)
             try:
-                arm.driver.check_target(goal)
+                arm.check_target(goal)
             except TargetRefused:
                 refused += 1
                 continue

@@ -180,7 +180,7 @@ class ExposeMap(Skill[ExposeMapParams]):
         self._start = arm.measured_cp()
         self._direction = tool_axis(self._start.rotation, p.along)
         self._goal = self._step_goal(self._next_step())
-        arm.driver.check_target(self._goal)  # the first step refused: nothing moved
+        arm.check_target(self._goal)  # the first step refused: nothing moved
 
     def _next_step(self) -> float:
         p = self.params
@@ -266,7 +266,7 @@ class ExposeMap(Skill[ExposeMapParams]):
         if further > self._tugged + 1e-9:
             goal = self._step_goal(further)
             try:
-                arm.driver.check_target(goal)
+                arm.check_target(goal)
             except TargetRefused as refused:
                 return self._back(f"{tug}, the next step refused ({refused}); the sac stayed "
                                   f"over the map ({state.describe()})")

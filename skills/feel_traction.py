@@ -215,7 +215,7 @@ class FeelTraction(Skill[FeelTractionParams]):
         self._axes: list[str] = [p.along, *p.then]
         self._felt: list[str] = []  # what each direction felt free so far said
         if p.lift > 0:
-            arm.driver.check_target(self._start)
+            arm.check_target(self._start)
         self._begin(0)
         self._goal = self._start
         if p.lift > 0:
@@ -232,7 +232,7 @@ class FeelTraction(Skill[FeelTractionParams]):
         self._settled_at = self.now() + self.params.settle
         # The first station must be reachable, or nothing moves; later ones the workspace
         # refuses end the tug with the stations reached.
-        self.arm(self.params.arm).driver.check_target(self._station(1))
+        self.arm(self.params.arm).check_target(self._station(1))
 
     def _standing_verdict(self) -> tuple[bool, str] | None:
         """The last felt verdict where nothing has been cut since (the same sac on the same
@@ -329,7 +329,7 @@ class FeelTraction(Skill[FeelTractionParams]):
         if held is not None:
             return self._conclude(arm, held, rise, stiffness, "")
         try:
-            arm.driver.check_target(self._station(len(self._loads)))
+            arm.check_target(self._station(len(self._loads)))
         except TargetRefused as refused:
             if stiffness is None:
                 return self._conclude(arm, None, rise, stiffness,

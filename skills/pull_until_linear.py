@@ -269,7 +269,7 @@ class PullUntilLinear(Skill[PullUntilLinearParams]):
     def _move_to(self, arm: ArmHandle, pulled: float) -> Status:
         """Servo to ``pulled`` metres along the pull direction from the start (checked first)."""
         goal = Pose(self._start.position + self._direction * pulled, self._start.rotation)
-        arm.driver.check_target(goal)
+        arm.check_target(goal)
         self._pulled = pulled
         self._goal = goal
         self._moving = True

@@ -7,8 +7,11 @@ The direction is the tool axis ``along`` at the start (default ``-z``, back up t
 ``+x`` lifts an FBF aligned by ``align(role: grasp)`` off the surface). Orientation is kept.
 SUCCESS when the measured tip is within ``tolerance`` of the goal; a goal outside the
 workspace fails at the start (``TargetRefused``) with nothing moved — unless ``min_distance`` is
-set: then the goal is shortened to the furthest point along the axis that the workspace
-envelope admits, and the skill fails at the start only when that is under ``min_distance``.
+set: then the goal is shortened to 0.5 mm short of the furthest point along the axis that the
+workspace envelope admits, and the skill fails at the start only when that is under
+``min_distance``. "Outside" is the arm handle's check (``ArmHandle.check_target``): the
+kinematic goal, and the true tool point there (kinematics + estimated bias), which the
+workspace guard reads.
 The motion layer never clamps a goal into the envelope; this is the skill choosing a shorter
 one, and saying so. Builtin twin seed 134 (tenth session): every attachment cut and seen
 separated, the final 10 mm lift of the forceps toward the camera was refused 0.8 mm short of
@@ -29,6 +32,10 @@ from executive.geometry import Pose
 from executive.skill import Skill
 from executive.tree.units import Length, Speed
 from skills.frames import ToolAxis, tool_axis
+
+
+#: how far inside the envelope's face a shortened goal stops
+EDGE_MARGIN = 0.0005
 
 
 class RetractParams(BaseModel):
@@ -67,11 +74,11 @@ class Retract(Skill[RetractParams]):
                     f"{self.params.arm}: the workspace admits {self._distance * 1e3:.1f} mm "
                     f"along {self.params.along}, under min_distance "
                     f"{self.params.min_distance * 1e3:.1f} mm")
-        arm.driver.check_target(self._goal)
+        arm.check_target(self._goal)
 
     def _admitted(self, goal: Pose) -> bool:
         try:
-            self.arm(self.params.arm).driver.check_target(goal)
+            self.arm(self.params.arm).check_target(goal)
         except TargetRefused:
             return False
         return True
@@ -89,7 +96,9 @@ class Retract(Skill[RetractParams]):
                 low = middle
             else:
                 high = middle
-        return low
+        # Stop short of the face: a goal on it leaves the tip's noise and the bias estimate's
+        # drift to put the tip read by the workspace guard outside (margin 0).
+        return max(0.0, low - EDGE_MARGIN)
 
     def on_tick(self) -> Status:
         arm = self.arm(self.params.arm)

@@ -123,7 +123,7 @@ class TractionCheck(Skill[TractionCheckParams]):
         self._start = start
         direction = tool_axis(start.rotation, self.params.along)
         self._tugged = Pose(start.position + direction * self.params.distance, start.rotation)
-        arm.driver.check_target(self._tugged)
+        arm.check_target(self._tugged)
         self._phase = "look"
         self._goal = start
         self._scenes = SceneCounter()

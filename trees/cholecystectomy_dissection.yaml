@@ -69,7 +69,10 @@ root:
                               child:
                                 skill: retract
                                 name: lift_torn_forceps
-                                params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
+                                # shortened at the workspace: failed approaches that never went down
+                                # lifted it 10 mm each, to the near plane (builtin seed 198)
+                                params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s,
+                                         min_distance: 2 mm}
                           - timeout:
                               duration: 3 s
                               child:
@@ -183,7 +186,10 @@ root:
                                           child:
                                             skill: retract
                                             name: lift_empty_forceps
-                                            params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
+                                            # shortened at the workspace: failed approaches that never went down
+                                            # lifted it 10 mm each, to the near plane (builtin seed 198)
+                                            params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s,
+                                                     min_distance: 2 mm}
                                       - timeout:
                                           duration: 3 s
                                           child:

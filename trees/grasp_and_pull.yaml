@@ -64,7 +64,10 @@ root:
                           name: lift_forceps
                           # clear of the sac: a missed bite leaves the closed jaws inside it,
                           # where the Center anchor is hidden, so 5 mm was not enough (seed 4)
-                          params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s}
+                          # shortened at the workspace: failed approaches that never went down
+                          # lifted it 10 mm each, to the near plane (builtin seed 198)
+                          params: {arm: psm2, distance: 10 mm, along: "+x", speed: 5 mm/s,
+                                   min_distance: 2 mm}
                     - timeout:
                         duration: 3 s
                         child:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from typing import Any
+
 import numpy as np
 
 from executive.geometry import Pose
@@ -61,9 +64,51 @@ def test_with_a_minimum_a_retract_stops_at_the_workspaces_edge_and_says_so() -> 
     rig = run(rig_with(one_skill_tree("retract", params), motion_limits=small))
     assert rig.state is RunState.SUCCEEDED
     tip = rig.drivers["psm1"].measured_cp_camera().value.position
-    assert abs(tip[0] - 0.03) <= 5e-4, "at the envelope's edge"
-    assert end_of(rig)["detail"] == ("retracted 20.0 mm along +x (of 30.0 mm: the "
+    # 0.5 mm short of the face (EDGE_MARGIN), within the 0.5 mm tolerance of that goal
+    assert 0.0289 <= tip[0] < 0.03, "just inside the envelope's edge"
+    assert end_of(rig)["detail"] == ("retracted 19.5 mm along +x (of 30.0 mm: the "
                                      "workspace's edge)")
+
+
+SMALL = MotionLimits(workspace=WorkspaceEnvelope(min_xyz=(-0.03, -0.03, 0.04),
+                                                 max_xyz=(0.03, 0.03, 0.16)))
+#: kinematics read 3 mm short of the true tip along camera +x, the lift's direction
+BIASED = {"psm1": Pose.from_translation([-0.003, 0.0, 0.0])}
+
+
+def _after_the_bias_converged(params: dict[str, str], guarded: bool = False) -> str:
+    """Wait a second (the rig's Scenes converge the bias estimate), then retract; with
+    ``guarded``, under the workspace guard the main tree runs everything under."""
+    retract: dict[str, Any] = {"timeout": {"duration": "30 s", "child": {
+        "skill": "retract", "name": "under_test", "params": params}}}
+    if guarded:
+        retract = {"guard": {"conditions": [{"condition": "in_workspace",
+                                             "params": {"arm": "psm1"}}], "child": retract}}
+    return json.dumps({"name": "t", "version": 1, "root": {"sequence": {"children": [
+        {"skill": "wait", "name": "settle", "params": {"duration": "1 s"}}, retract]}}})
+
+
+def test_a_retract_whose_true_tip_would_leave_the_workspace_fails_at_once() -> None:
+    """Builtin twin seed 198 (eighteenth session): the driver admitted a 10 mm lift of the
+    forceps by its kinematic goal, and on the way the tip the workspace guard reads
+    (kinematics + estimated bias) crossed the envelope's near plane and ended the run."""
+    params = {**RETRACT, "distance": "18 mm", "along": "+x"}  # kinematics end at 28 mm of 30
+    rig = run(rig_with(_after_the_bias_converged(params), bias=BIASED, motion_limits=SMALL))
+    assert rig.runtime.visual["psm1"].state.converged
+    assert rig.state is RunState.FAILED
+    assert "(kinematics + estimated bias), outside the workspace" in end_of(rig)["detail"]
+    assert not rig.arms["psm1"].servo_goals
+
+
+def test_with_a_minimum_a_retract_keeps_the_true_tip_inside_the_workspace() -> None:
+    params = {**RETRACT, "distance": "30 mm", "along": "+x", "min_distance": "5 mm"}
+    rig = run(rig_with(_after_the_bias_converged(params, guarded=True), bias=BIASED,
+                       motion_limits=SMALL))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason  # the guard never tripped
+    correction = rig.runtime.visual["psm1"]
+    assert correction.true_tip().position[0] < 0.03
+    assert rig.drivers["psm1"].measured_cp_camera().value.position[0] < 0.0275
+    assert "(of 30.0 mm: the workspace's edge)" in end_of(rig)["detail"]
 
 
 def test_a_retract_the_workspace_admits_less_than_its_minimum_of_fails_at_once() -> None:
@@ -72,7 +117,7 @@ def test_a_retract_the_workspace_admits_less_than_its_minimum_of_fails_at_once()
     params = {**RETRACT, "distance": "30 mm", "along": "+x", "min_distance": "25 mm"}
     rig = run(rig_with(one_skill_tree("retract", params), motion_limits=small))
     assert rig.state is RunState.FAILED
-    assert "admits 20.0 mm along +x, under min_distance 25.0 mm" in end_of(rig)["detail"]
+    assert "admits 19.5 mm along +x, under min_distance 25.0 mm" in end_of(rig)["detail"]
     assert not rig.arms["psm1"].servo_goals
 
 
