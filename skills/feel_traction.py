@@ -62,14 +62,21 @@ twin's noise, ``force_noise``, is 5 mN per component).
 A verdict stands until something more is cut: with the dissection map's cut trace unchanged
 since the last one the skill ends at once with it, moving nothing ("felt not free at …",
 FAILURE; "felt free at …", SUCCESS), so a tree that asks pass after pass does not tug the same
-sac again and again.
+sac again and again. With ``feel_again: N`` a not-free verdict stands only ``feel_again_after``
+(10 s): then, nothing cut since, the sac is felt once more, up to N more times per cut trace.
+Why: a not-free verdict near the slope's threshold is not a measurement to stake the run on;
+builtin seed 199 (eighteenth session) had every attachment cut and read 3.4 mN/mm over the
+last 6 mm along +y (the load rose 0.018 N over the whole 16 mm tug, against 2.0 mN/mm), and
+spent its last 25 passes with nothing left to cut, each refused a new feel. A surgeon who
+feels a hold and sees nothing to cut feels again before looking for it.
 
 The verdict is written to the blackboard key :data:`~skills.traction_check.TRACTION_KEY`
 (``free``, ``by: load``, ``rise_n``, ``stiffness_n_per_m``, ``tug_mm``, ``loads_n``, ``cut``,
-``t``), where ``separated(traction_key: traction)`` reads it. FAILURE also when the jaws do not
-squeeze (open jaws feel nothing, and their zero load would read as free), when the grasp is
-lost, on stale kinematics or load, or on a goal outside the workspace (``TargetRefused`` at the
-start: nothing moved; later: a verdict from the stations reached, then back). Energy is never
+``t``, ``feel``: 1 for the first verdict on this cut trace, 2 for the next…), where
+``separated(traction_key: traction)`` reads it. FAILURE also when the jaws do not squeeze
+(open jaws feel nothing, and their zero load would read as free), when the grasp is lost, on
+stale kinematics or load, or on a goal outside the workspace (``TargetRefused`` at the start:
+nothing moved; later: a verdict from the stations reached, then back). Energy is never
 involved.
 """
 
@@ -142,6 +149,12 @@ class FeelTractionParams(BaseModel):
     closed_below: Angle = Field(default=math.radians(5.0),
                                 description="jaw at or below this with no effort: grasp lost")
     min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
+    feel_again: int = Field(
+        default=0, ge=0, le=2,
+        description="times a not-free verdict is felt again with nothing cut since")
+    feel_again_after: Duration = Field(
+        default=10.0, gt=0, le=300.0,
+        description="how long a not-free verdict stands before it is felt again")
 
     @model_validator(mode="after")
     def _tail_within_the_tug(self) -> FeelTractionParams:
@@ -202,6 +215,7 @@ class FeelTraction(Skill[FeelTractionParams]):
         self._readings: list[float] = []
         self._last_stamp: float | None = None
         self._verdict: tuple[bool, str] | None = None
+        self._feel = 1  # the verdict's number on this cut trace (_standing_verdict may raise it)
         standing = self._standing_verdict()
         if standing is not None:
             self._outcome = standing
@@ -244,9 +258,17 @@ class FeelTraction(Skill[FeelTractionParams]):
                 or last.get("free") is None or last.get("cut") != self._cut_count()):
             return None
         free = last.get("free") is True
-        return free, (f"felt {'free' if free else 'not free'} at {float(last.get('t', 0.0)):.1f} s "
+        felt_at = float(last.get("t", 0.0))
+        feels = int(last.get("feel", 1))
+        again = ""
+        if not free and feels <= self.params.feel_again:
+            if self.now() - felt_at >= self.params.feel_again_after:
+                self._feel = feels + 1
+                return None  # a second opinion (feel_again)
+            again = f"; felt again from {felt_at + self.params.feel_again_after:.1f} s"
+        return free, (f"felt {'free' if free else 'not free'} at {felt_at:.1f} s "
                       f"(the load rose {float(last.get('rise_n', 0.0)):.3f} N) and nothing has "
-                      "been cut since: not tugged again")
+                      f"been cut since: not tugged again{again}")
 
     def _cut_count(self) -> int:
         dissection = dissection_of(self.runtime)
@@ -387,7 +409,7 @@ class FeelTraction(Skill[FeelTractionParams]):
             "rise_n": round(rise, 4),
             "stiffness_n_per_m": None if stiffness is None else round(stiffness, 3),
             "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
-            "cut": self._cut_count(), "t": self.now()})
+            "cut": self._cut_count(), "t": self.now(), "feel": self._feel})
 
     def _finish(self, arm: ArmHandle, note: str) -> Status:
         """A later direction could not be felt: no verdict, and back home (lowered) first."""

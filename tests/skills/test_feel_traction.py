@@ -258,6 +258,54 @@ def test_a_verdict_stands_until_something_more_is_cut() -> None:
     assert verdict(again)["cut"] == more_cut.cut.shape[0]
 
 
+def _felt_earlier(rig: Rig, *, t: float, feel: int = 1, free: bool = False) -> Rig:
+    """``felt_before`` with the verdict felt at run time ``t`` (the rig starts at 0), as the
+    ``feel``-th verdict on HALF_CUT's trace, the map unchanged since."""
+    board = rig.runtime.blackboard
+    board.declare(TRACTION_KEY)
+    board.write(TRACTION_KEY, {"free": free, "by": "load", "rise_n": 0.018,
+                               "cut": int(HALF_CUT.cut.shape[0]), "t": t, "feel": feel},
+                "test")
+    return with_map(rig, HALF_CUT)
+
+
+AGAIN = {**FEEL, "feel_again": 1, "feel_again_after": "10 s"}
+
+
+def test_with_feel_again_a_held_verdict_is_felt_once_more_after_a_while() -> None:
+    """Builtin seed 199 (eighteenth session): every attachment cut, the feel read 3.4 mN/mm
+    along +y against 2.0 (the load rose 0.018 N in all), and the run spent its last 25 passes
+    with nothing to cut, each refused a new feel. Nothing cut since, the sac is felt again."""
+    rig = run(_felt_earlier(feeling(drag, AGAIN), t=-15.0))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason  # felt anew: free
+    assert rig.arms["psm2"].servo_goals
+    assert verdict(rig)["feel"] == 2
+    assert verdict(rig)["cut"] == HALF_CUT.cut.shape[0]
+
+
+def test_a_held_verdict_stands_until_feel_again_after_has_passed() -> None:
+    rig = run(_felt_earlier(feeling(drag, AGAIN), t=-5.0))
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"] == ("felt not free at -5.0 s (the load rose 0.018 N) and "
+                                     "nothing has been cut since: not tugged again; felt again "
+                                     "from 5.0 s")
+    assert not rig.arms["psm2"].servo_goals
+
+
+def test_feel_again_is_spent_per_cut_trace_and_a_free_verdict_is_never_felt_again() -> None:
+    second = run(_felt_earlier(feeling(drag, AGAIN), t=-15.0, feel=2))
+    assert second.state is RunState.FAILED
+    assert end_of(second)["detail"].endswith("nothing has been cut since: not tugged again")
+    assert not second.arms["psm2"].servo_goals
+    free = run(_felt_earlier(feeling(drag, AGAIN), t=-15.0, free=True))
+    assert free.state is RunState.SUCCEEDED
+    assert not free.arms["psm2"].servo_goals
+    # without feel_again (the skill's default) a held verdict stands however old
+    default = run(_felt_earlier(feeling(drag), t=-100.0))
+    assert default.state is RunState.FAILED
+    assert not default.arms["psm2"].servo_goals
+
+
 def test_a_grasp_lost_during_the_tug_fails_at_once() -> None:
     rig = feeling(drag).start()
     rig.tick(25)
