@@ -33,7 +33,6 @@ from executive.skill import Skill
 from executive.tree.units import Length, Speed
 from skills.frames import ToolAxis, tool_axis
 
-
 #: how far inside the envelope's face a shortened goal stops
 EDGE_MARGIN = 0.0005
 

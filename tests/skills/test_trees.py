@@ -348,7 +348,8 @@ def test_a_sac_felt_held_is_tugged_twice_and_not_called_separated_by_the_feel() 
     assert len(feels) >= 10, feels  # pass after pass asks
     tugged = [k for k, f in enumerate(feels)
               if f.startswith("not free along -z: it pulls back more")]
-    assert len(tugged) == 2 and tugged[0] == 0, feels
+    assert len(tugged) == 2, feels
+    assert tugged[0] == 0, feels
     assert ends[tugged[1]]["t"] - ends[0]["t"] >= 10.0  # felt again only after 10 s
     standing = [f for k, f in enumerate(feels) if k not in tugged]
     assert all(f.startswith("felt not free at ") for f in standing)  # otherwise it stands
