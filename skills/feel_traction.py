@@ -62,13 +62,13 @@ twin's noise, ``force_noise``, is 5 mN per component).
 A verdict stands until something more is cut: with the dissection map's cut trace unchanged
 since the last one the skill ends at once with it, moving nothing ("felt not free at …",
 FAILURE; "felt free at …", SUCCESS), so a tree that asks pass after pass does not tug the same
-sac again and again. With ``feel_again: N`` a not-free verdict stands only ``feel_again_after``
-(10 s): then, nothing cut since, the sac is felt once more, up to N more times per cut trace.
-Why: a not-free verdict near the slope's threshold is not a measurement to stake the run on;
-builtin seed 199 (eighteenth session) had every attachment cut and read 3.4 mN/mm over the
-last 6 mm along +y (the load rose 0.018 N over the whole 16 mm tug, against 2.0 mN/mm), and
-spent its last 25 passes with nothing left to cut, each refused a new feel. A surgeon who
-feels a hold and sees nothing to cut feels again before looking for it.
+sac again and again. With ``feel_again: N`` (default 0) a not-free verdict stands only
+``feel_again_after`` (10 s): then, nothing cut since, the sac is felt once more, up to N more
+times per cut trace. Written for builtin seed 199 (eighteenth session: every attachment cut, it
+read 3.4 mN/mm over the last 6 mm along +y against 2.0, the load risen 0.018 N over the whole
+16 mm tug, and spent its last 25 passes with nothing left to cut); the main tree does not use
+it: felt again, 199 read not free once more, and 202 was tugged again while held and lost
+sight of its last attachment (docs/skills.md "Felt again").
 
 The verdict is written to the blackboard key :data:`~skills.traction_check.TRACTION_KEY`
 (``free``, ``by: load``, ``rise_n``, ``stiffness_n_per_m``, ``tug_mm``, ``loads_n``, ``cut``,

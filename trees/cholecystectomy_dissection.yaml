@@ -349,9 +349,9 @@ root:
                     # confirmed it (a neck held out of sight: builtin 189, 190). Feel it: tug
                     # the held sac and read the forceps' load (skills/feel_traction.py);
                     # nothing pulling back is separation, where the
-                    # map still shows nothing attached. A held verdict is felt once more 10 s
-                    # later, nothing cut since (builtin 199: every attachment cut, read 3.4
-                    # mN/mm along +y against 2.0), then not again until more is cut. No tug to *look* under the sac (skills/expose_map.py):
+                    # map still shows nothing attached. A held verdict is not felt again until
+                    # more has been cut (feel_again, tried on held-out 196-205, rescued no run
+                    # and tugging a held sac again lost 202 its last attachment). No tug to *look* under the sac (skills/expose_map.py):
                     # a tug moves a freed sac off the map and one held by a slack strand too,
                     # so sight cannot tell them apart (builtin 133 was called separated at 0.91).
                     - sequence:
@@ -378,8 +378,7 @@ root:
                               child:
                                 skill: feel_traction
                                 name: feel_for_attachment
-                                params: {arm: psm2, then: ["+y", "-y"], lift: 6 mm,
-                                         feel_again: 1, feel_again_after: 10 s}
+                                params: {arm: psm2, then: ["+y", "-y"], lift: 6 mm}
                           - condition: separated
                             name: felt_free
                             params: {min_points: 3, frames: 1, dissected: {},

@@ -326,9 +326,7 @@ def test_a_sac_felt_free_over_the_map_ends_the_run_separated() -> None:
     assert until["values"]["attached_points"] < 3
 
 
-def test_a_sac_felt_held_is_tugged_twice_and_not_called_separated_by_the_feel() -> None:
-    """Held, the sac is felt once more 10 s later with nothing cut since (``feel_again: 1``: a
-    verdict near the threshold is not staked on, builtin 199), then the verdict stands."""
+def test_a_sac_felt_held_is_tugged_once_and_not_called_separated_by_the_feel() -> None:
     holder: dict[str, Rig] = {}
     rig = rig_seeing("cholecystectomy_dissection.yaml", sac_over_the_map(holder))
     holder["rig"] = rig
@@ -343,17 +341,12 @@ def test_a_sac_felt_held_is_tugged_twice_and_not_called_separated_by_the_feel() 
     rig.start()
     rig.tick_until(lambda r: r.state.terminal, max_ticks=8000)
     assert rig.state is RunState.FAILED
-    ends = [e for e in rig.named("node.end") if e["node"].endswith("feel_for_attachment")]
-    feels = [e["detail"] for e in ends]
+    feels = [e["detail"] for e in rig.named("node.end")
+             if e["node"].endswith("feel_for_attachment")]
     assert len(feels) >= 10, feels  # pass after pass asks
-    tugged = [k for k, f in enumerate(feels)
-              if f.startswith("not free along -z: it pulls back more")]
-    assert len(tugged) == 2, feels
-    assert tugged[0] == 0, feels
-    assert ends[tugged[1]]["t"] - ends[0]["t"] >= 10.0  # felt again only after 10 s
-    standing = [f for k, f in enumerate(feels) if k not in tugged]
-    assert all(f.startswith("felt not free at ") for f in standing)  # otherwise it stands
-    assert all(f.endswith("not tugged again") for f in feels[tugged[1] + 1:])  # spent
+    tugged = [f for f in feels if f.startswith("not free along -z: it pulls back more")]
+    assert tugged == feels[:1]
+    assert all(f.startswith("felt not free at ") for f in feels[1:])  # the verdict stands
 
 
 def test_a_stump_of_three_attached_boundary_points_gets_a_round_of_its_own() -> None:
