@@ -20,6 +20,12 @@ RUN_PERCEPTION ?= builtin
 RUN_ARGS ?= --config config/run.yaml --seed $(RUN_SEED) --perception $(RUN_PERCEPTION) \
             --autonomy supervised --auto-confirm
 
+# The suite runs on every core (pytest-xdist), a test file to a worker: module and session
+# fixtures (twin runs, rendered frames, the firmware build) are made once per worker that needs
+# them, not once per test. `make test PYTEST_ARGS=` runs it in one process, as plain `pytest`
+# does (and `-s` shows the figures tests print).
+PYTEST_ARGS ?= -n auto --dist loadfile
+
 .PHONY: run test lint typecheck unit system-deps venv install install-dev clean
 
 run: install

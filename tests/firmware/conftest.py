@@ -8,6 +8,7 @@ toolchain present is an error, never a skip.
 
 from __future__ import annotations
 
+import fcntl
 import shutil
 import subprocess
 from collections.abc import Callable, Iterator
@@ -19,8 +20,8 @@ import pytest
 
 from tests.firmware.emulator import FIRMWARE, HARNESS, Emulator
 
-#: Timing figures measured by the tests, printed at the end of the run.
-MEASURED: dict[str, str] = {}
+#: The user property under which a test's timing figures reach the end-of-run summary.
+TIMING = "esu_firmware_timing"
 
 
 def _missing_toolchain() -> str | None:
@@ -56,10 +57,15 @@ def builds() -> Builds:
     if reason is not None:
         pytest.skip(reason)
     esu = FIRMWARE / "esu"
-    _make("-C", str(esu))
-    _make("-C", str(esu), "COMPAT=1")
-    _make("-C", str(esu), "TEST_HOOKS=1")
-    _make("-C", str(FIRMWARE / "test"))
+    # One build at a time: pytest-xdist workers each run this session fixture, and two makes
+    # writing the same objects at once would link a torn image.
+    (esu / "build").mkdir(exist_ok=True)
+    with (esu / "build" / ".lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        _make("-C", str(esu))
+        _make("-C", str(esu), "COMPAT=1")
+        _make("-C", str(esu), "TEST_HOOKS=1")
+        _make("-C", str(FIRMWARE / "test"))
     return Builds(esu / "esu.elf", esu / "esu-compat.elf", esu / "esu-testhooks.elf", HARNESS)
 
 
@@ -84,12 +90,18 @@ def emulator(builds: Builds, start_emulator: Callable[[Path], Emulator]) -> Emul
 
 
 @pytest.fixture
-def measured() -> dict[str, str]:
-    return MEASURED
+def measured(request: pytest.FixtureRequest) -> Iterator[dict[str, str]]:
+    """Figures a test measured, for the run's summary. They travel on the test's report
+    (``user_properties``), which pytest-xdist carries from its workers to the summary."""
+    figures: dict[str, str] = {}
+    yield figures
+    request.node.user_properties.extend((TIMING, item) for item in figures.items())
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
-    if MEASURED:
+    figures = [value for reports in terminalreporter.stats.values() for report in reports
+               for key, value in getattr(report, "user_properties", ()) if key == TIMING]
+    if figures:
         terminalreporter.section("ESU firmware timing (simulated time, from the harness)")
-        for name, value in MEASURED.items():
+        for name, value in dict(figures).items():
             terminalreporter.write_line(f"{name}: {value}")

@@ -21,6 +21,13 @@ def _rig_folders() -> set[Path]:
     return set(Path(tempfile.gettempdir()).glob("surgex-rig-*"))
 
 
+@pytest.fixture(autouse=True)
+def own_temporary_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Temporary folders go under this test's own: rigs that tests in other pytest-xdist
+    workers build at the same moment would show up in the shared one."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+
+
 def test_a_rig_built_from_text_leaves_no_temporary_tree_file() -> None:
     before = _rig_folders()
     rig = Rig.from_yaml(TREE)
