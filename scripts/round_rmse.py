@@ -13,16 +13,22 @@ prints per round (a pass of the repeat, as `metrics.json` counts them):
 - `attached`: the twin's remaining attachment vertices pooled over the round, the same way (how
   far the boundary that still holds moved); and the attachments holding at its start and end.
 
-With `--trace` it also prints, every 10th Scene, the mean across-axis offset of the seen
-boundary in six slices along the round's axis (mm): a slice that jumps is the boundary seen
-somewhere else.
+- `near`: the pooled RMSE of only the points within 4 mm of the twin's remaining attachment
+  curve, and the share of points that lie so near: what the boundary seen elsewhere (freed
+  edge beside plain liver, a far piece of contact) adds to `pooled`.
 
-    .venv/bin/python scripts/round_rmse.py --seed 30 --perception builtin --to 181 [--trace]
+With `--cut` only the Scenes that arrived while a skill that requests energy ran count (the
+metrics' `cut_rmse_mm`). With `--trace` it also prints, every 10th Scene, the mean across-axis
+offset of the seen boundary in six slices along the round's axis (mm): a slice that jumps is
+the boundary seen somewhere else.
+
+    .venv/bin/python scripts/round_rmse.py --seed 30 --perception builtin --to 181 [--cut] [--trace]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +49,7 @@ class Seen:
     points: FloatArray
     attached_points: FloatArray
     attached: int
+    cutting: bool
 
 
 def _mm(value: float | None) -> str:
@@ -58,6 +65,23 @@ def _windows(rows: list[Seen], width: float) -> list[float]:
         if value is not None:
             out.append(value)
     return out
+
+
+#: a seen boundary point within this of the twin's remaining attachment curve is "near" it
+NEAR = 0.004
+
+
+def _near_truth(row: Seen) -> FloatArray:
+    """The row's boundary points within :data:`NEAR` of its attachment curve (densified
+    between consecutive attached vertices)."""
+    curve = row.attached_points
+    if len(curve) == 0:
+        return np.zeros((0, 3))
+    if len(curve) > 1:
+        curve = np.concatenate([np.linspace(a, b, 20) for a, b in itertools.pairwise(curve)])
+    distance = np.min(np.linalg.norm(row.points[:, None] - curve[None], axis=2), axis=1)
+    near: FloatArray = row.points[distance < NEAR]
+    return near
 
 
 def _trace(rows: list[Seen]) -> None:
@@ -82,6 +106,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     session_arguments(parser, start=False)
     parser.add_argument("--trace", action="store_true", help="across-axis offsets per Scene")
+    parser.add_argument("--cut", action="store_true",
+                        help="only the Scenes that arrived while energy was requested")
     args = parser.parse_args()
 
     session = main_tree_session(args.seed, args.perception, args.t1)
@@ -94,12 +120,17 @@ def main() -> None:
             return
         seen.append(Seen(now, rounds[-1].index, np.array(scene.boundary_points, dtype=float),
                          np.asarray(truth.boundary(), dtype=float),
-                         int(np.count_nonzero(truth.attached))))
+                         int(np.count_nonzero(truth.attached)), session.metrics._cutting()))
 
     run_probed(session, each_new_scene(0.0, probe), args.t1)
-    print("round  t from-to      Scenes  pooled  per Scene  2 s   attached (mm)  holding")
+    if args.cut:
+        seen = [r for r in seen if r.cutting]
+    print("round  t from-to      Scenes  pooled  per Scene  2 s   attached (mm)  holding  "
+          "near (mm, share)")
     for index in sorted({r.round for r in seen}):
         rows = [r for r in seen if r.round == index]
+        near = [_near_truth(r) for r in rows]
+        share = sum(len(n) for n in near) / max(1, sum(len(r.points) for r in rows))
         per_scene = [v for v in map(spline_rmse, (r.points for r in rows)) if v is not None]
         held = [r.attached_points for r in rows if len(r.attached_points) >= 3]
         windows = _windows(rows, 2.0)
@@ -108,7 +139,8 @@ def main() -> None:
               f"{_mm(float(np.median(per_scene)) if per_scene else None):>9}  "
               f"{_mm(float(np.median(windows)) if windows else None):>4}  "
               f"{_mm(spline_rmse(np.concatenate(held)) if held else None):>13}  "
-              f"{rows[0].attached}→{rows[-1].attached}")
+              f"{rows[0].attached}→{rows[-1].attached}  "
+              f"{_mm(spline_rmse(np.concatenate(near)) if near else None):>8} {share:.2f}")
         if args.trace:
             _trace(rows)
 
