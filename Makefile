@@ -11,9 +11,10 @@ RUN_OUT ?= runs/latest
 # `surgex run` exits 0 only when the dissection succeeds; `make run` reports how it ended and
 # where its audit log and metrics are, and fails only when the run could not be made at all
 # (exit status 2 and up, or no summary written: bad arguments, a crash). On seed 30 the
-# builtin run separates the gallbladder in 8 passes (tenth session: 116 s of twin time,
-# 27.4 s of energy, 10.3 mm² collateral, about 3 min of wall time; docs/status.md); other
-# seeds still fail, and the report says so.
+# builtin run separates the gallbladder in 3 passes (eighteenth session, the `fossa` twin:
+# 199.7 s of twin time, 17.6 s of energy, 3.1 mm² collateral; about 11 min of wall time
+# beside another twin run, 27 min with the install; docs/status.md); some seeds still fail
+# (9 of 10 held-out seeds separated), and the report says so.
 RUN_TREE ?= trees/cholecystectomy_dissection.yaml
 RUN_SEED ?= 30
 RUN_PERCEPTION ?= builtin
