@@ -14,14 +14,10 @@ import subprocess
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pytest
 
-from tests.firmware.emulator import FIRMWARE, HARNESS, Emulator
-
-#: The user property under which a test's timing figures reach the end-of-run summary.
-TIMING = "esu_firmware_timing"
+from tests.firmware.emulator import FIRMWARE, FIRMWARE_TIMING, HARNESS, Emulator
 
 
 def _missing_toolchain() -> str | None:
@@ -91,17 +87,10 @@ def emulator(builds: Builds, start_emulator: Callable[[Path], Emulator]) -> Emul
 
 @pytest.fixture
 def measured(request: pytest.FixtureRequest) -> Iterator[dict[str, str]]:
-    """Figures a test measured, for the run's summary. They travel on the test's report
-    (``user_properties``), which pytest-xdist carries from its workers to the summary."""
+    """Figures a test measured, for the run's summary (printed by ``tests/conftest.py``). They
+    travel on the test's report (``user_properties``), which pytest-xdist carries from its
+    workers to the summary."""
     figures: dict[str, str] = {}
     yield figures
-    request.node.user_properties.extend((TIMING, item) for item in figures.items())
+    request.node.user_properties.extend((FIRMWARE_TIMING, item) for item in figures.items())
 
-
-def pytest_terminal_summary(terminalreporter: Any) -> None:
-    figures = [value for reports in terminalreporter.stats.values() for report in reports
-               for key, value in getattr(report, "user_properties", ()) if key == TIMING]
-    if figures:
-        terminalreporter.section("ESU firmware timing (simulated time, from the harness)")
-        for name, value in dict(figures).items():
-            terminalreporter.write_line(f"{name}: {value}")

@@ -20,6 +20,10 @@ from typing import TypeVar
 ROOT = Path(__file__).resolve().parents[2]
 FIRMWARE = ROOT / "firmware"
 HARNESS = FIRMWARE / "test" / "esu-harness"
+#: The user property under which a test reports its timing figures (``conftest.py``'s
+#: ``measured`` fixture) to the end-of-run summary (``tests/conftest.py``): test reports carry
+#: user properties from pytest-xdist's workers to the process that writes the summary.
+FIRMWARE_TIMING = "esu_firmware_timing"
 
 E = TypeVar("E")
 
