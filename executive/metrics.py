@@ -19,6 +19,16 @@ Per round (a pass of a ``repeat`` node, DESIGN §7):
   attachments (16 mm: the whole boundary moves), re-tensions and approaches: ``make run``'s
   seed 30 pools 5.5 mm over its feel's pass, which cuts nothing, and 1.0–3.3 mm over its cuts
   (fourteenth session, docs/status.md).
+* ``followed_rmse_mm`` — ``rmse_mm`` over the boundary the hook actually followed: per new
+  Scene while a skill that follows the boundary runs (``follow_boundary``), the points it chose
+  its targets among (:meth:`executive.skill.Skill.followed_boundary`). The paper's follower
+  took its targets from all of its boundary; ours, with ``dissected``, only from the
+  stretches the dissection map may still count attached (not cut over, not moved off where
+  the boundary was mapped attached: ``skills.dissection_map``). The Scene's boundary also
+  holds freed edge lying beside the liver, which perception alone cannot tell from
+  attachment and which the hook does not follow (held-out builtin 196's fourth round: 2.73 mm
+  over the cut's Scenes, 0.51 mm over the points the map counts attached; twentieth session,
+  docs/status.md). ``cut_rmse_mm`` keeps the Scene's whole boundary; both are reported.
 * ``distance_mm`` — the PCH's travel during the round (sum of tick-to-tick displacements of its
   estimated true tip).
 * ``duration_s`` — run-clock time of the round.
@@ -133,6 +143,7 @@ class RoundRecord:
     end: float | None = None
     boundary_points: list[FloatArray] = field(default_factory=list)
     cut_boundary_points: list[FloatArray] = field(default_factory=list)  # while cutting
+    followed_points: list[FloatArray] = field(default_factory=list)  # what the hook followed
     distance: float = 0.0
     cut_time: float = 0.0
     cut_distance: float = 0.0
@@ -143,11 +154,14 @@ class RoundRecord:
         per_scene = [r for r in map(spline_rmse, self.boundary_points) if r is not None]
         cut = spline_rmse(np.concatenate(self.cut_boundary_points)
                           if self.cut_boundary_points else np.zeros((0, 3)))
+        followed = spline_rmse(np.concatenate(self.followed_points)
+                               if self.followed_points else np.zeros((0, 3)))
         return {
             "round": self.index,
             "rmse_mm": None if rmse is None else round(rmse * 1e3, 4),
             "scene_rmse_mm": round(float(np.median(per_scene)) * 1e3, 4) if per_scene else None,
             "cut_rmse_mm": None if cut is None else round(cut * 1e3, 4),
+            "followed_rmse_mm": None if followed is None else round(followed * 1e3, 4),
             "distance_mm": round(self.distance * 1e3, 3),
             "duration_s": None if self.end is None else round(self.end - self.start, 3),
             "cut_s": round(self.cut_time, 3),
@@ -184,6 +198,7 @@ class MetricsCollector:
         self._tip_errors: list[float] = []
         self._tracked_errors: list[float] = []
         self._energy_skills: list[Skill[Any]] | None = None
+        self._skills: list[Skill[Any]] | None = None
         self._last_tick: float | None = None
         runtime.add_round_listener(self._on_round)
 
@@ -210,6 +225,10 @@ class MetricsCollector:
                 current.boundary_points.append(points)
                 if cutting:
                     current.cut_boundary_points.append(points)
+            if current is not None:
+                followed = self._followed(scene)
+                if followed is not None:
+                    current.followed_points.append(followed)
             self._record_tip_errors(scene)
         now = self.runtime.clock.now()
         if current is not None and cutting and self._last_tick is not None:
@@ -233,6 +252,22 @@ class MetricsCollector:
             self._energy_skills = [n for n in nodes.values()
                                    if isinstance(n, Skill) and n.requests_energy]
         return any(n.status is Status.RUNNING for n in self._energy_skills)
+
+    def _followed(self, scene: Scene) -> FloatArray | None:
+        """The points a running boundary-following skill chose its targets among on this
+        tick's Scene (``None``: none runs, or it has not read this Scene)."""
+        if self._skills is None:
+            nodes = self.runtime.nodes()
+            if not nodes:
+                return None
+            self._skills = [n for n in nodes.values() if isinstance(n, Skill)]
+        for node in self._skills:
+            if node.status is not Status.RUNNING:
+                continue
+            followed = node.followed_boundary()
+            if followed is not None and followed[0] == scene.stamp:
+                return np.array(followed[1], dtype=np.float64).reshape(-1, 3)
+        return None
 
     def _estimated_tip(self, arm: str) -> FloatArray | None:
         correction = self.runtime.visual.get(arm)
@@ -266,6 +301,7 @@ class MetricsCollector:
         rmses = [r["rmse_mm"] for r in rounds if r["rmse_mm"] is not None]
         scene_rmses = [r["scene_rmse_mm"] for r in rounds if r["scene_rmse_mm"] is not None]
         cut_rmses = [r["cut_rmse_mm"] for r in rounds if r["cut_rmse_mm"] is not None]
+        followed = [r["followed_rmse_mm"] for r in rounds if r["followed_rmse_mm"] is not None]
         return {
             "outcome": outcome,
             "rounds": len(self.rounds),
@@ -274,6 +310,8 @@ class MetricsCollector:
             "mean_scene_rmse_mm": (round(float(np.mean(scene_rmses)), 4) if scene_rmses
                                    else None),
             "mean_cut_rmse_mm": round(float(np.mean(cut_rmses)), 4) if cut_rmses else None,
+            "mean_followed_rmse_mm": (round(float(np.mean(followed)), 4) if followed
+                                      else None),
             "separation_fraction": None if gt is None else round(1.0 - gt.attached_fraction, 4),
             # With ground truth, how many attachments still hold: a run the tree called
             # "succeeded" with any left is a false separation (the CLI says so).

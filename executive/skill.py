@@ -255,6 +255,16 @@ class Skill(py_trees.behaviour.Behaviour, Generic[P]):
     def on_end(self, reason: EndReason) -> None:
         """After the safe stop, once per activation."""
 
+    def followed_boundary(self) -> tuple[float, npt.NDArray[np.float64]] | None:
+        """For a skill that follows the boundary: the points it chose its targets among on its
+        latest tick, with the stamp of the Scene they came from; ``None`` for other skills.
+
+        The metrics' ``followed_rmse_mm`` pools them: the boundary the hook actually followed,
+        which may be less than the Scene's (``follow_boundary`` with ``dissected`` leaves out
+        stretches the dissection map knows are cut or moved off the liver).
+        """
+        return None
+
     def arms_used(self) -> tuple[str, ...]:
         """Arms this skill may command; checked at setup against the configured arms."""
         arm = getattr(self.params, "arm", None)

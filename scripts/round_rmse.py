@@ -12,10 +12,21 @@ prints per round (a pass of the repeat, as `metrics.json` counts them):
 - `2 s`: the median over 2-second windows (the boundary's drift within seconds);
 - `attached`: the twin's remaining attachment vertices pooled over the round, the same way (how
   far the boundary that still holds moved); and the attachments holding at its start and end.
-
+  Read it with care: with ten or fewer vertices the smoothing spline does not follow the
+  interface's bow, and a set of vertices that stays put reads about 0.7 mm (builtin 204, round
+  1: 0.69-0.72 mm in every single Scene); `-` below 8 points.
 - `near`: the pooled RMSE of only the points within 4 mm of the twin's remaining attachment
   curve, and the share of points that lie so near: what the boundary seen elsewhere (freed
   edge beside plain liver, a far piece of contact) adds to `pooled`.
+- `map`: the pooled RMSE of only the points the dissection map still counts attached
+  (`skills.dissection_map.remaining` with the main tree's default `dissected: {}`: within 3 mm
+  of where the boundary was mapped attached, further than 1 mm from where energy went), and
+  their share: the boundary `follow_boundary` chooses its targets from.
+- `smoothed`: pooled / per-Scene RMSE with each Scene's boundary depth replaced by the median
+  depth of its 11 neighbours along the boundary (each point kept on its own pixel's ray), and
+  `map smoothed` the same for the map's points: how much of the figure is depth scatter along
+  the contour (the sac rises steeply from its edge, so a pixel's shift of the mask's edge moves
+  the depth). A measurement only; perception does not smooth.
 
 With `--cut` only the Scenes that arrived while a skill that requests energy ran count (the
 metrics' `cut_rmse_mm`). With `--trace` it also prints, every 10th Scene, the mean across-axis
@@ -38,6 +49,7 @@ from main_tree_session import each_new_scene, main_tree_session, run_probed, ses
 from executive.metrics import spline_rmse
 from executive.session import Session
 from perception.scene import Scene
+from skills.dissection_map import DissectedParams, dissection_of, remaining_mask
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -50,6 +62,27 @@ class Seen:
     attached_points: FloatArray
     attached: int
     cutting: bool
+    mapped: npt.NDArray[np.bool_]  # which of `points` the dissection map counts attached
+
+
+#: half-width, in boundary points, of the depth median of the `smoothed` columns
+DEPTH_WINDOW = 5
+
+
+def _depth_smoothed(points: FloatArray) -> FloatArray:
+    """``points`` (ordered along the boundary, camera frame) with each depth the median of
+    its ±:data:`DEPTH_WINDOW` neighbours', along its own ray from the camera."""
+    z = points[:, 2]
+    median = np.array([np.median(z[max(0, i - DEPTH_WINDOW):i + DEPTH_WINDOW + 1])
+                       for i in range(len(z))])
+    out: FloatArray = points / z[:, None] * median[:, None]
+    return out
+
+
+def _pooled_and_per_scene(sets: list[FloatArray]) -> str:
+    pooled = spline_rmse(np.concatenate(sets)) if sets else None
+    per_scene = [v for v in map(spline_rmse, sets) if v is not None]
+    return f"{_mm(pooled)}/{_mm(float(np.median(per_scene)) if per_scene else None)}"
 
 
 def _mm(value: float | None) -> str:
@@ -120,17 +153,25 @@ def main() -> None:
             return
         seen.append(Seen(now, rounds[-1].index, np.array(scene.boundary_points, dtype=float),
                          np.asarray(truth.boundary(), dtype=float),
-                         int(np.count_nonzero(truth.attached)), session.metrics._cutting()))
+                         int(np.count_nonzero(truth.attached)), session.metrics._cutting(),
+                         remaining_mask(scene.boundary_points, dissection_of(session.runtime),
+                                        DissectedParams())))
 
     run_probed(session, each_new_scene(0.0, probe), args.t1)
     if args.cut:
         seen = [r for r in seen if r.cutting]
     print("round  t from-to      Scenes  pooled  per Scene  2 s   attached (mm)  holding  "
-          "near (mm, share)")
+          "near (mm, share)  map (mm, share)  smoothed  map smoothed")
     for index in sorted({r.round for r in seen}):
         rows = [r for r in seen if r.round == index]
         near = [_near_truth(r) for r in rows]
-        share = sum(len(n) for n in near) / max(1, sum(len(r.points) for r in rows))
+        total = max(1, sum(len(r.points) for r in rows))
+        share = sum(len(n) for n in near) / total
+        mapped = [r.points[r.mapped] for r in rows]
+        smoothed = [_depth_smoothed(r.points) for r in rows]
+        smoothed_mapped = [p[r.mapped] for p, r in zip(smoothed, rows, strict=True)
+                           if r.mapped.any()]
+        mapped_share = sum(len(m) for m in mapped) / total
         per_scene = [v for v in map(spline_rmse, (r.points for r in rows)) if v is not None]
         held = [r.attached_points for r in rows if len(r.attached_points) >= 3]
         windows = _windows(rows, 2.0)
@@ -140,7 +181,11 @@ def main() -> None:
               f"{_mm(float(np.median(windows)) if windows else None):>4}  "
               f"{_mm(spline_rmse(np.concatenate(held)) if held else None):>13}  "
               f"{rows[0].attached}→{rows[-1].attached}  "
-              f"{_mm(spline_rmse(np.concatenate(near)) if near else None):>8} {share:.2f}")
+              f"{_mm(spline_rmse(np.concatenate(near)) if near else None):>8} {share:.2f}  "
+              f"{_mm(spline_rmse(np.concatenate(mapped)) if mapped else None):>8} "
+              f"{mapped_share:.2f}  "
+              f"{_pooled_and_per_scene(smoothed):>9}  "
+              f"{_pooled_and_per_scene(smoothed_mapped):>9}")
         if args.trace:
             _trace(rows)
 

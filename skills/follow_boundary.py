@@ -146,6 +146,7 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
     Params = FollowBoundaryParams
     motion = True
     example_params: ClassVar[Mapping[str, Any] | None] = {"arm": "psm1"}
+    _followed: tuple[float, FloatArray] | None = None  # per activation, from on_start
 
     def on_start(self) -> None:
         arm = self.arm(self.params.arm)
@@ -159,6 +160,11 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
         self._last_tracked: FloatArray = arm.true_pose().position
         #: Ticks this activation moved on the converged bias while the track was lost.
         self.blind_ticks = 0
+        self._followed = None
+
+    def followed_boundary(self) -> tuple[float, FloatArray] | None:
+        """The points this tick's targets were chosen among, and their Scene's stamp."""
+        return self._followed
 
     def on_tick(self) -> Status:
         p = self.params
@@ -187,6 +193,7 @@ class FollowBoundary(Skill[FollowBoundaryParams]):
                 return self.fail(f"nothing left to cut: of {boundary.shape[0]} boundary points "
                                  f"{targets.shape[0]} may still be attached (the rest cut over "
                                  "or moved off where the boundary was attached)")
+        self._followed = (scene.stamp, targets)
         avoid = None
         if p.clear_of is not None:
             avoid = tool_points(self.runtime, p.clear_of, instrument_of(self.arm(p.clear_of)),

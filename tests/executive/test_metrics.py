@@ -144,3 +144,16 @@ root:
     assert round_["rmse_mm"] > 0.5  # the move before the cut
     assert round_["cut_rmse_mm"] < 0.05  # the cut saw one boundary
     assert summary["mean_cut_rmse_mm"] == round_["cut_rmse_mm"]
+
+
+def test_the_followed_rmse_pools_only_what_the_hook_followed() -> None:
+    # Without a skill that follows the boundary there is no followed figure, never one made
+    # up from the Scene's boundary.
+    still = [curve() for _ in range(10)]
+    moved = [curve() + [0.0, 0.003, 0.0] for _ in range(10)]
+    summary = RoundRecord(1, "round", 0.0, boundary_points=moved + still,
+                          followed_points=still).summary()
+    assert summary["rmse_mm"] == pytest.approx(1.5, rel=0.05)
+    assert summary["followed_rmse_mm"] < 0.02
+    assert RoundRecord(2, "round", 0.0, boundary_points=still).summary()[
+        "followed_rmse_mm"] is None

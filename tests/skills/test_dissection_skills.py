@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from executive.metrics import MetricsCollector
 from executive.supervisor import RunState
 from executive.testing import Rig, make_scene
 from perception.scene import Scene
@@ -208,6 +209,33 @@ def test_follow_boundary_skips_what_was_cut_over() -> None:
     assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
     # the round ends before the stretch already cut (its 1 mm radius) instead of at x = 40 mm
     assert 0.0235 < camera_tip(rig, "psm1")[0] < 0.0255
+
+
+def test_the_metrics_pool_only_the_boundary_the_hook_followed() -> None:
+    # The Scene's far half is freed edge lying 4 mm across from where the boundary was mapped
+    # attached (the twin's freed edge springs back toward the forceps as it is cut): the
+    # Scene's boundary pools that move, the followed boundary (the map's near half) does not.
+    freed = BOUNDARY[:, 0] > 0.025
+    moved = BOUNDARY + np.where(freed[:, None], [0.0, 0.004, 0.0], 0.0)
+
+    def freed_far_half(t: float, rig: Rig | None) -> Scene:
+        scene = boundary_here(t, rig)
+        points = moved if t > 0.5 else BOUNDARY  # the far half moves off once the round runs
+        return dataclasses.replace(scene, boundary_points=points)
+
+    tree = json.dumps({"name": "t", "version": 1, "root": {"repeat": {"count": 1, "child": {
+        "timeout": {"duration": "30 s", "child": {"skill": "follow_boundary",
+                                                  "params": FOLLOW}}}}}})
+    rig = with_map(rig_with(tree, LiveScenes(freed_far_half)), DissectionMap(BOUNDARY))
+    metrics = MetricsCollector(rig.runtime)
+    rig.runner.on_tick = lambda _runner: metrics.on_tick()
+    run(rig)
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    (round_,) = metrics.summary(rig.state.value, 0)["per_round"]
+    assert round_["rmse_mm"] > 1.0  # the Scene's boundary holds the freed half's move
+    assert round_["followed_rmse_mm"] < 0.05  # the hook followed only the mapped near half
+    assert metrics.summary(rig.state.value, 0)["mean_followed_rmse_mm"] == round_[
+        "followed_rmse_mm"]
 
 
 def test_follow_boundary_fails_when_nothing_is_left_to_cut() -> None:
