@@ -66,11 +66,26 @@ class _StepTimer:
         self.seconds += time.perf_counter() - start
 
 
-def physics_rtf(config: SimConfig, sim_seconds: float, timer: _StepTimer | None = None
-                ) -> float:
+def physics_rtf(config: SimConfig, sim_seconds: float, timer: _StepTimer | None = None,
+                stages: dict[str, float] | None = None) -> float:
+    """Real-time factor of the busy scene over ``sim_seconds``; with ``stages``, MuJoCo's own
+    per-stage timers are switched on and their microseconds per physics step written into it
+    (with the Newton solver's mean iterations, contacts and constraint rows per step)."""
     backend, t0 = _busy_scene(config)
     if timer is not None:
         timer.seconds = 0.0
+    data = backend.world.data  # type: ignore[attr-defined]
+    solver_iterations: list[int] = []
+    contacts: list[int] = []
+    rows: list[int] = []
+    if stages is not None:
+        import mujoco
+
+        # MuJoCo times its stages only with a clock callback installed; a Python one costs
+        # about a microsecond per call, a few percent of a step.
+        mujoco.set_mjcb_time(time.perf_counter)
+        for entry in data.timer:
+            entry.duration, entry.number = 0.0, 0
     arm = backend.arms["psm2"]  # type: ignore[attr-defined]
     hook = backend.arms["psm1"]  # type: ignore[attr-defined]
     start, hook_start = arm.measured_cp().value, hook.measured_cp().value
@@ -83,7 +98,23 @@ def physics_rtf(config: SimConfig, sim_seconds: float, timer: _StepTimer | None 
         hook.servo_cp(hook_start.with_position(hook_start.position + np.array([0.005 * s, 0, 0])))
         backend.energy_unit.keep_alive()  # type: ignore[attr-defined]
         backend.clock.sleep_until(t)  # type: ignore[attr-defined]
+        if stages is not None:
+            solver_iterations.append(int(data.solver_niter[0]))
+            contacts.append(int(data.ncon))
+            rows.append(int(data.nefc))
     elapsed = time.perf_counter() - wall
+    if stages is not None:
+        import mujoco
+
+        mujoco.set_mjcb_time(None)
+        steps = max(1, data.timer[mujoco.mjtTimer.mjTIMER_STEP].number)
+        for member in mujoco.mjtTimer.__members__.values():
+            if int(member) < len(data.timer) and data.timer[int(member)].number:
+                name = member.name.removeprefix("mjTIMER_").lower()
+                stages[name] = 1e6 * data.timer[int(member)].duration / steps
+        stages["solver iterations"] = float(np.mean(solver_iterations))
+        stages["contacts"] = float(np.mean(contacts))
+        stages["constraint rows"] = float(np.mean(rows))
     backend.close()  # type: ignore[attr-defined]
     return sim_seconds / elapsed
 
@@ -152,6 +183,18 @@ def main() -> None:
         f"({1e6 * timer.seconds / (3.0 / shipped.physics.timestep):.0f} us per "
         f"{1e3 * shipped.physics.timestep:.0f} ms step: MuJoCo alone would run "
         f"{3.0 / timer.seconds:.1f}x), the twin's Python control the rest"
+    )
+    # Where mj_step's own time goes (MuJoCo's stage timers; the clock callback slows it a little).
+    stages: dict[str, float] = {}
+    physics_rtf(shipped, 1.0, stages=stages)
+    step = stages["step"]
+    split = ", ".join(f"{name} {stages[name]:.0f} us ({100 * stages[name] / step:.0f} %)"
+                      for name in ("constraint", "position", "pos_make", "pos_collision",
+                                   "pos_kinematics", "velocity") if name in stages)
+    print(
+        f"  mj_step {step:.0f} us per step with its timers on: {split}; Newton "
+        f"{stages['solver iterations']:.1f} iterations, {stages['contacts']:.0f} contacts, "
+        f"{stages['constraint rows']:.0f} constraint rows per step"
     )
     rgb = render_rate(30, depth=False, labels=False, keypoints=False)
     stereo = render_rate(30, depth=True, labels=False, keypoints=True)
