@@ -6,8 +6,10 @@ The set-up is `tests/skills/test_feel_traction_twin.py`'s: grasp mid-sac, pull 1
 cut every attachment but KEEP (`neck`: the firm neck alone; `link5`: the interface's middle
 link; `freed`: none), then `feel_traction` lifted 6 mm and tugged along one tool direction,
 oracle perception. Prints how far the flex vertices moved along the tug from its first station
-to its farthest, as fractions of the forceps' travel (the least-moved 5 % and the median), and
-the load's verdict.
+to its farthest, as fractions of the forceps' travel (the least-moved 5 % and the median), the
+seen gallbladder's trailing and leading edges the same way (the 3rd and 97th percentiles of
+its mask's 3D points along the tug, as `scripts/feel_motion.py` measures them in the task),
+and the load's verdict.
 
     .venv/bin/python scripts/feel_motion_setup.py --case neck --seed 6 --along +y
 """
@@ -26,6 +28,8 @@ from py_trees.common import Status
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from feel_motion import _seen_points
+
 from tests.safety.test_guards_twin import run_twin
 from tests.skills.test_feel_traction_twin import LIFTED, feel_tree, pulled_leaving
 
@@ -39,7 +43,8 @@ def main() -> None:
     parser.add_argument("--along", choices=("-x", "+y", "-y"), required=True)
     args = parser.parse_args()
 
-    stations: list[tuple[np.ndarray, np.ndarray]] = []
+    stations: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+    state_camera: dict[str, Any] = {}
     state: dict[str, Any] = {"node": None}
 
     def on_tick(runner: Any, backend: Any) -> None:
@@ -52,8 +57,11 @@ def main() -> None:
         if getattr(node, "_phase", None) not in ("settle", "move"):
             return  # lifting or going back: not a tug
         world = backend.twin.world
+        state_camera["to_camera"] = backend.twin.camera.to_camera
+        scene = runner.runtime.scene
         stations.append((np.array(world.fbf.true_pose_world.position, dtype=np.float64),
-                         world.vertex_positions()))
+                         world.vertex_positions(),
+                         None if scene is None else _seen_points(scene)))
 
     params = {**LIFTED, "along": args.along, "then": []}
     patch = pytest.MonkeyPatch()
@@ -66,15 +74,24 @@ def main() -> None:
     finally:
         patch.undo()
     (end,) = [e for e in run.named("node.end") if str(e["node"]).endswith("under_test")]
-    first_forceps, first_vertices = stations[0]
-    travels = [float(np.linalg.norm(f - first_forceps)) for f, _ in stations]
+    first_forceps, first_vertices, first_seen = stations[0]
+    travels = [float(np.linalg.norm(f - first_forceps)) for f, _, _ in stations]
     far = int(np.argmax(travels))
     travel = travels[far]
-    forceps, vertices = stations[far]
-    moved = (vertices - first_vertices) @ ((forceps - first_forceps) / travel) / travel
+    forceps, vertices, seen = stations[far]
+    u = (forceps - first_forceps) / travel
+    moved = (vertices - first_vertices) @ u / travel
+    view = "seen: no gallbladder mask"
+    if first_seen is not None and seen is not None:
+        to_camera = state_camera["to_camera"]
+        u_camera = (to_camera(forceps) - to_camera(first_forceps)).reshape(3) / travel
+        a, b = first_seen @ u_camera, seen @ u_camera
+        trailing = (np.percentile(b, 3) - np.percentile(a, 3)) / travel
+        leading = (np.percentile(b, 97) - np.percentile(a, 97)) / travel
+        view = f"seen trailing {trailing:.2f} leading {leading:.2f}"
     print(f"{args.case} seed {args.seed} along {args.along}: tug {travel * 1e3:.1f} mm, truth "
-          f"p5 {np.percentile(moved, 5):.2f} p50 {np.median(moved):.2f}; {run.outcome}: "
-          f"{end['detail']}")
+          f"p5 {np.percentile(moved, 5):.2f} p50 {np.median(moved):.2f}, {view}; "
+          f"{run.outcome}: {end['detail']}")
 
 
 if __name__ == "__main__":
