@@ -87,6 +87,7 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
+import numpy.typing as npt
 from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -94,12 +95,17 @@ from executive.errors import TargetRefused
 from executive.geometry import Pose
 from executive.skill import ArmHandle, Skill
 from executive.tree.units import Angle, Duration, Length, Speed
+from perception.scene import Scene
 from skills.dissection_map import dissection_of
 from skills.frames import ToolAxis, tool_axis
 from skills.jaw import grasp_lost, jaw_age_problem, read_jaw
+from skills.scene_checks import DEFAULT_MAX_SCENE_AGE, scene_problem
 from skills.traction_check import TRACTION_KEY
 
-__all__ = ["FeelTraction", "FeelTractionParams", "load_verdict", "tail_stiffness"]
+FloatArray = npt.NDArray[np.float64]
+
+__all__ = ["FeelTraction", "FeelTractionParams", "edges_came_along", "load_verdict",
+           "tail_stiffness"]
 
 
 class FeelTractionParams(BaseModel):
@@ -149,6 +155,12 @@ class FeelTractionParams(BaseModel):
     closed_below: Angle = Field(default=math.radians(5.0),
                                 description="jaw at or below this with no effort: grasp lost")
     min_effort: float = Field(default=0.1, gt=0, description="N·m of squeeze that shows a hold")
+    came_along: float | None = Field(
+        default=None, gt=0, le=1.0,
+        description="a tug that reads held by its slope alone (its rise under `held_rise`, its "
+                    "load under `max_load`) is free when the seen gallbladder's trailing and "
+                    "leading edges both moved at least this fraction of the forceps' travel "
+                    "along it (None: the load alone decides)")
     feel_again: int = Field(
         default=0, ge=0, le=2,
         description="times a not-free verdict is felt again with nothing cut since")
@@ -198,6 +210,40 @@ def tail_stiffness(distances: list[float], loads: list[float], tail: int) -> flo
     return float(np.polyfit(distances[-tail:], loads[-tail:], 1)[0])
 
 
+#: the seen gallbladder's edges: these percentiles of its points along the tug
+EDGE_PERCENTILES = (3.0, 97.0)
+#: fewer seen gallbladder points than this and the sac's motion is not measured
+MIN_SEEN_POINTS = 200
+
+
+def seen_gallbladder(scene: Scene) -> FloatArray | None:
+    """The 3D points of the Scene's gallbladder mask (camera frame), or None where the Scene
+    has no mask or cloud, or shows fewer than :data:`MIN_SEEN_POINTS` of them."""
+    mask = scene.masks.get("gallbladder")
+    if mask is None or scene.cloud is None or mask.shape != scene.cloud.shape[:2]:
+        return None
+    points = np.asarray(scene.cloud, dtype=np.float64)[mask]
+    points = points[np.all(np.isfinite(points), axis=1)]
+    return points if points.shape[0] >= MIN_SEEN_POINTS else None
+
+
+def edges_came_along(before: FloatArray, after: FloatArray, travel: FloatArray
+                     ) -> tuple[float, float] | None:
+    """How far the seen sac's trailing and leading edges moved along a tug, as fractions of
+    the forceps' travel ``travel`` (camera frame, metres): the change of the 3rd and 97th
+    percentiles of its points along the tug between ``before`` and ``after``. None for a tug
+    under a millimetre."""
+    length = float(np.linalg.norm(travel))
+    if length < 1e-3:
+        return None
+    u = travel / length
+    a, b = before @ u, after @ u
+    low, high = EDGE_PERCENTILES
+    trailing = float(np.percentile(b, low) - np.percentile(a, low)) / length
+    leading = float(np.percentile(b, high) - np.percentile(a, high)) / length
+    return trailing, leading
+
+
 class FeelTraction(Skill[FeelTractionParams]):
     """Tug in steps, feeling the load; SUCCESS when nothing pulls back (free), then return."""
 
@@ -216,6 +262,8 @@ class FeelTraction(Skill[FeelTractionParams]):
         self._last_stamp: float | None = None
         self._verdict: tuple[bool, str] | None = None
         self._feel = 1  # the verdict's number on this cut trace (_standing_verdict may raise it)
+        #: per direction, how far the seen sac's edges came along (where came_along asked)
+        self._came: dict[str, tuple[float, float]] = {}
         standing = self._standing_verdict()
         if standing is not None:
             self._outcome = standing
@@ -242,6 +290,8 @@ class FeelTraction(Skill[FeelTractionParams]):
         self._direction = tool_axis(self._start.rotation, self._axes[index])
         self._distances, self._loads, self._readings = [], [], []
         self._last_stamp = None
+        self._seen_start: tuple[FloatArray, FloatArray] | None = None  # tip, sac at station 0
+        self._came_free = False  # this direction: held by the slope alone, but it came along
         self._phase = "settle"
         self._settled_at = self.now() + self.params.settle
         # The first station must be reachable, or nothing moves; later ones the workspace
@@ -347,9 +397,12 @@ class FeelTraction(Skill[FeelTractionParams]):
         self._distances.append(len(self._loads) * p.step)
         self._loads.append(float(np.mean(self._readings)))
         self._readings = []
+        if p.came_along is not None and len(self._loads) == 1:
+            self._seen_start = self._seen_now(arm)
         held, rise, stiffness = load_verdict(self._distances, self._loads, p)
         if held is not None:
-            return self._conclude(arm, held, rise, stiffness, "")
+            held, note = self._slope_only_verdict(arm, held, rise)
+            return self._conclude(arm, held, rise, stiffness, note)
         try:
             arm.check_target(self._station(len(self._loads)))
         except TargetRefused as refused:
@@ -358,14 +411,59 @@ class FeelTraction(Skill[FeelTractionParams]):
                                       f"the tug stopped at {self._distances[-1] * 1e3:.0f} mm "
                                       f"({refused})")
             # judged on the stations reached, as a whole tug would be
-            stiff = stiffness >= p.held_stiffness
+            stiff, note = self._slope_only_verdict(arm, stiffness >= p.held_stiffness, rise)
             return self._conclude(arm, stiff, rise, stiffness,
-                                  f"; the workspace ended the tug at "
+                                  f"{note}; the workspace ended the tug at "
                                   f"{self._distances[-1] * 1e3:.0f} mm")
         self._phase = "move"
         self._goal = self._station(len(self._loads))
         arm.servo_cp(self._goal, max_speed=p.speed)
         return Status.RUNNING
+
+    def _seen_now(self, arm: ArmHandle) -> tuple[FloatArray, FloatArray] | None:
+        """The forceps' tip and the seen sac's points now (camera frame), if a fresh Scene
+        shows the sac."""
+        scene = self.scene
+        if scene is None or scene_problem(scene, self.now(), DEFAULT_MAX_SCENE_AGE) is not None:
+            return None
+        seen = seen_gallbladder(scene)
+        if seen is None:
+            return None
+        return np.asarray(arm.true_pose().position, dtype=np.float64), seen
+
+    def _slope_only_verdict(self, arm: ArmHandle, held: bool, rise: float
+                            ) -> tuple[bool, str]:
+        """With ``came_along``, a verdict held by the load's slope alone turns free where the
+        seen sac came along with the forceps (both edges at least that fraction of its travel).
+
+        A freed sac that slides can still load the forceps a little more with every step (the
+        sac bunching ahead of the jaws, its drag rippling): builtin ``fossa`` 199, 212 and 215
+        read 3.4, 4.4 and 2.2 mN/mm with every attachment cut and failed with nothing left to
+        cut, against the 2 mN/mm of ``held_stiffness``; seed 6's firm neck reads 2.5, so the
+        threshold cannot move. A held sac pivots about what holds it and leaves part of itself
+        behind, a freed one comes along whole: on the twin probe the neck tugged toward it left
+        the seen sac's leading edge at 0.08 of the tug, where 212's freed sac moved both edges
+        0.85 (docs/skills.md, "Where the sac goes under the tug"). A rise past ``held_rise`` or
+        a load at ``max_load`` is never overruled.
+        """
+        p = self.params
+        if (p.came_along is None or not held or rise >= p.held_rise
+                or self._loads[-1] >= p.max_load):
+            return held, ""
+        now = self._seen_now(arm)
+        if now is None or self._seen_start is None:
+            return held, "; the sac's motion not seen"
+        (tip0, seen0), (tip1, seen1) = self._seen_start, now
+        came = edges_came_along(seen0, seen1, tip1 - tip0)
+        if came is None:
+            return held, ""
+        self._came[self._axes[self._axis]] = came
+        moved = (f"the seen sac's trailing and leading edges moved {came[0]:.2f} and "
+                 f"{came[1]:.2f} of the tug")
+        if min(came) >= p.came_along:
+            self._came_free = True
+            return False, f"; {moved} (from {p.came_along:.2f}: free)"
+        return held, f"; {moved}, not both {p.came_along:.2f}: it did not come along"
 
     def _conclude(self, arm: ArmHandle, held: bool | None, rise: float,
                   stiffness: float | None, note: str) -> Status:
@@ -385,6 +483,10 @@ class FeelTraction(Skill[FeelTractionParams]):
             said = (f"not free{along}: it pulls back more the farther it goes, held or "
                     f"stretching ({felt}; from {p.held_rise:.3f} N or {p.held_stiffness:.1f} "
                     f"mN/mm, or at {p.max_load:.2f} N){note}")
+        elif self._came_free:
+            said = (f"free: it came along{along}, though it pulled back more the farther it "
+                    f"went ({felt}, under {p.held_rise:.3f} N but from "
+                    f"{p.held_stiffness:.1f} mN/mm){note}")
         else:
             said = (f"free: nothing pulls back{along} ({felt}, under {p.held_rise:.3f} N and "
                     f"{p.held_stiffness:.1f} mN/mm){note}")
@@ -409,6 +511,7 @@ class FeelTraction(Skill[FeelTractionParams]):
             "rise_n": round(rise, 4),
             "stiffness_n_per_m": None if stiffness is None else round(stiffness, 3),
             "tug_mm": round(tug * 1e3, 3), "loads_n": [round(x, 4) for x in self._loads],
+            "came_along": {axis: [round(x, 3) for x in came] for axis, came in self._came.items()},
             "cut": self._cut_count(), "t": self.now(), "feel": self._feel})
 
     def _finish(self, arm: ArmHandle, note: str) -> Status:

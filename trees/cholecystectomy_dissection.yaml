@@ -373,12 +373,18 @@ root:
                           # Lifted 6 mm first: the forceps lying on the sac pinned it to the
                           # liver (its wrist 1.0-1.3 N on builtin fossa 183), and a freed sac
                           # stretched between the jaws and the pinch read not free.
+                          # A tug held by the load's slope alone is free where the seen sac
+                          # came along whole, both edges 0.8 of the tug: more than any held
+                          # sac measured (0.75, the twin probe's mid link; the firm neck on
+                          # slope alone 0.08-0.43); builtin 212 read 4.4 mN/mm with every
+                          # attachment cut, its edges 0.86 and 0.85 (docs/skills.md).
                           - timeout:
                               duration: 120 s
                               child:
                                 skill: feel_traction
                                 name: feel_for_attachment
-                                params: {arm: psm2, then: ["+y", "-y"], lift: 6 mm}
+                                params: {arm: psm2, then: ["+y", "-y"], lift: 6 mm,
+                                         came_along: 0.8}
                           - condition: separated
                             name: felt_free
                             params: {min_points: 3, frames: 1, dissected: {},

@@ -33,7 +33,13 @@ from tests.skills.kit import (
     run,
     safe_stops,
 )
-from tests.skills.test_dissection_skills import BOUNDARY, with_map
+from tests.skills.test_dissection_skills import (
+    BOUNDARY,
+    PROJECTION,
+    SHAPE,
+    boundary_here,
+    with_map,
+)
 from tests.skills.test_expose_map import HALF_CUT, Sac, deepest_tug
 from tests.skills.test_traction_check import verdict
 
@@ -581,3 +587,111 @@ def test_a_free_feel_counts_only_until_energy_goes_somewhere_new() -> None:
     assert not result.ok
     assert result.reason.endswith("under gallbladder when last seen; separated in 0 of 1 "
                                   "consecutive Scenes")
+
+
+# ------------------------------------------------------------- came_along: the sac's motion
+
+
+def soft_hold(d: float) -> float:
+    """Held by the slope alone: 2.2 mN/mm past the drag, a 31 mN rise over 16 mm (seed 6's
+    firm neck on the twin probe read 2.5 mN/mm; freed builtin 215 read 2.2, 212 4.4)."""
+    return drag(d) + 2.2 * max(d - STEP, 0.0)
+
+
+class SeenSac:
+    """Scenes of a sac patch beside the forceps (10 × 6 mm at its tip's depth, 0.25 mm apart),
+    each point moved by ``follows(x)`` of the forceps' travel since the first Scene, ``x`` its
+    place along the patch from 0 (its far end) to 1 (the jaws): 1 everywhere for a freed sac
+    that comes along whole, rising from 0 for one that pivots about a hold at its far end.
+    Rendered as a gallbladder mask and an organised cloud (f = 600 px, as the kit's Scenes)."""
+
+    def __init__(self, follows: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.follows = follows
+        self.start: np.ndarray | None = None
+        xs, ys = np.meshgrid(np.arange(0.0, 0.01 + 1e-9, 0.00025),
+                             np.arange(-0.003, 0.003 + 1e-9, 0.00025))
+        self.along = xs.ravel() / 0.01
+        self.patch = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+
+    def __call__(self, t: float, rig: Rig | None) -> Scene:
+        scene = boundary_here(t, rig)
+        if rig is None:
+            return scene
+        tip = camera_tip(rig, "psm2")
+        if self.start is None:
+            self.start = tip
+        base = self.start + [-0.0105, 0.0, 0.0]  # the patch runs to 0.5 mm short of the jaws
+        points = base + self.patch + self.follows(self.along)[:, None] * (tip - self.start)
+        uv = np.rint(points[:, :2] / points[:, 2:3] * 600.0 + [320.0, 256.0]).astype(int)
+        mask = np.zeros(SHAPE, dtype=bool)
+        cloud = np.full((*SHAPE, 3), np.nan)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < SHAPE[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < SHAPE[0])
+        mask[uv[inside, 1], uv[inside, 0]] = True
+        cloud[uv[inside, 1], uv[inside, 0]] = points[inside]
+        return dataclasses.replace(scene, projection=PROJECTION, cloud=cloud,
+                                   masks={"gallbladder": mask},
+                                   instrument_mask=np.zeros(SHAPE, dtype=bool))
+
+
+CAME_ALONG = {**FEEL, "came_along": 0.8}  # as the main tree
+
+
+def whole(x: np.ndarray) -> np.ndarray:
+    return np.ones_like(x)
+
+
+def pivoting(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+def test_a_sac_held_by_the_slope_alone_that_comes_along_whole_is_free() -> None:
+    """Builtin fossa 212: every attachment cut, 4.4 mN/mm over the last 6 mm and 48 mN of
+    rise, its seen edges 0.86 and 0.85 of the tug (docs/skills.md)."""
+    rig = run(feeling(soft_hold, CAME_ALONG, scenes=LiveScenes(SeenSac(whole))))
+    assert rig.state is RunState.SUCCEEDED, rig.supervisor.reason
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("free: it came along, though it pulled back more the farther it "
+                             "went (the load rose 0.031 N over a 16 mm tug, 2.2 mN/mm")
+    assert "trailing and leading edges moved 1.00 and 1.00 of the tug" in detail
+    felt = verdict(rig)
+    assert felt["free"] is True
+    assert felt["came_along"] == {"-z": [pytest.approx(1.0, abs=0.02)] * 2}
+
+
+def test_without_came_along_the_same_sac_is_not_free() -> None:
+    rig = run(feeling(soft_hold, FEEL, scenes=LiveScenes(SeenSac(whole))))
+    assert rig.state is RunState.FAILED
+    assert verdict(rig)["came_along"] == {}
+
+
+def test_a_sac_that_pivots_about_a_hold_stays_held() -> None:
+    """The firm neck tugged toward it on the twin probe (seed 6, +y): the seen sac's leading
+    edge moved 0.08 of the tug, its trailing 0.72."""
+    rig = run(feeling(soft_hold, CAME_ALONG, scenes=LiveScenes(SeenSac(pivoting))))
+    assert rig.state is RunState.FAILED
+    detail = end_of(rig)["detail"]
+    assert detail.startswith("not free: it pulls back more the farther it goes")
+    assert "not both 0.80: it did not come along" in detail
+    trailing, leading = verdict(rig)["came_along"]["-z"]  # type: ignore[index]
+    assert trailing < 0.1 < 0.9 < leading
+
+
+def test_came_along_never_overrules_a_rise() -> None:
+    """A taut link stops the tug at 0.1 N of rise whatever the view shows."""
+    rig = run(feeling(lambda d: drag(d) + 20.0 * max(d - STEP, 0.0), CAME_ALONG,
+                      scenes=LiveScenes(SeenSac(whole))))
+    assert rig.state is RunState.FAILED
+    assert "the load rose 0.120 N over a 8 mm tug" in end_of(rig)["detail"]
+    assert verdict(rig)["came_along"] == {}
+
+
+def test_without_a_seen_sac_the_load_decides() -> None:
+    rig = run(feeling(soft_hold, CAME_ALONG))  # the kit's Scenes have no cloud
+    assert rig.state is RunState.FAILED
+    assert end_of(rig)["detail"].endswith("the sac's motion not seen")
+
+
+@pytest.mark.parametrize("fraction", [0.0, 1.5])
+def test_came_along_is_a_fraction_of_the_tug(fraction: float) -> None:
+    with pytest.raises(ValidationError):
+        FeelTractionParams(arm="psm2", came_along=fraction)

@@ -97,3 +97,18 @@ def test_the_firm_neck_alone_is_felt_along_the_pull_alone(
     end = felt(tmp_path, monkeypatch, keep=None, seed=6, params=FEEL)
     assert end["outcome"] == "failed", end
     assert str(end["detail"]).startswith("not free: it pulls back more"), end
+
+
+#: As the main tree feels since the twentieth session: a verdict held by the load's slope alone
+#: turns free where the seen sac's edges both came along 0.8 of the tug.
+CAME_ALONG = {**LIFTED, "came_along": 0.8}
+
+
+@pytest.mark.parametrize("seed", [4, 6])
+def test_the_firm_neck_is_still_felt_not_free_where_the_sac_must_come_along(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed: int) -> None:
+    """The hold the slope alone tells (seed 6's neck: 2.5 mN/mm) pivots the sac about it: the
+    seen sac does not come along, and the verdict stands."""
+    end = felt(tmp_path, monkeypatch, keep=None, seed=seed, params=CAME_ALONG)
+    assert end["outcome"] == "failed", end
+    assert str(end["detail"]).startswith("not free along "), end
