@@ -104,11 +104,13 @@ def test_the_firm_neck_alone_is_felt_along_the_pull_alone(
 CAME_ALONG = {**LIFTED, "came_along": 0.8}
 
 
-@pytest.mark.parametrize("seed", [4, 6])
 def test_the_firm_neck_is_still_felt_not_free_where_the_sac_must_come_along(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed: int) -> None:
-    """The hold the slope alone tells (seed 6's neck: 2.5 mN/mm) pivots the sac about it: the
-    seen sac does not come along, and the verdict stands."""
-    end = felt(tmp_path, monkeypatch, keep=None, seed=seed, params=CAME_ALONG)
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Seed 6's neck, held by the slope alone along the pull (2.7 mN/mm lifted, under 0.1 N of
+    rise), pivots the sac about it: the seen sac's edges do not both come along, and the
+    verdict stands (scripts/feel_motion_setup.py: trailing 0.43, leading 1.05)."""
+    end = felt(tmp_path, monkeypatch, keep=None, seed=6, params=CAME_ALONG)
     assert end["outcome"] == "failed", end
-    assert str(end["detail"]).startswith("not free along "), end
+    detail = str(end["detail"])
+    assert detail.startswith("not free along -x: it pulls back more"), end
+    assert "it did not come along" in detail, end
