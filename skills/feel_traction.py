@@ -25,6 +25,12 @@ pulls back with its drag alone. This skill makes that test with the arm's CRTK
    direction felt free and ``then`` names more, it feels along the next one from there, and
    ends. Free only when every direction is.
 
+With ``came_along`` (the main tree: 0.8), a tug that reads held by the slope alone (its rise
+under ``held_rise``, its load under ``max_load``) is free where the seen gallbladder came along
+whole: both its trailing and leading edges (the 3rd and 97th percentiles of its mask's 3D
+points along the tug) moved that fraction of the forceps' travel (:meth:`FeelTraction.
+_slope_only_verdict`; docs/skills.md, "Came along").
+
 ``lift`` first raises the forceps along ``lift_along`` (the aligned FBF's ``+x``, the surface
 normal) and tugs from there, then lowers it again at the end. The forceps aligned parallel to
 the surface lies on the sac it holds, and in the twin its wrist pinned the sac to the liver
@@ -484,7 +490,7 @@ class FeelTraction(Skill[FeelTractionParams]):
                     f"stretching ({felt}; from {p.held_rise:.3f} N or {p.held_stiffness:.1f} "
                     f"mN/mm, or at {p.max_load:.2f} N){note}")
         elif self._came_free:
-            said = (f"free: it came along{along}, though it pulled back more the farther it "
+            said = (f"free{along}: it came along, though it pulled back more the farther it "
                     f"went ({felt}, under {p.held_rise:.3f} N but from "
                     f"{p.held_stiffness:.1f} mN/mm){note}")
         else:
