@@ -350,12 +350,14 @@ def test_garbage_truncated_bad_checksum_and_replayed_frames_are_refused_and_chan
         "no checksum": (b"$12,OFF\n", EsuCode.EFRAME),
         "bad checksum": (corrupt, EsuCode.ECRC),
         "truncated, then a new frame": (off_frame[:6], EsuCode.EFRAME),
-        "replayed seq": (encode_frame(11, "OFF"), EsuCode.ESEQ),
+        "replayed seq": (None, EsuCode.ESEQ),  # the last accepted sequence number again
         "old seq": (encode_frame(3, "OFF"), EsuCode.ESEQ),
         "lower-case checksum": (lower_hex, EsuCode.EFRAME),
     }
     bad_before = on.frames_bad
-    for name, (data, code) in cases.items():
+    last = 11  # the last sequence number the firmware accepted
+    for name, (frame, code) in cases.items():
+        data = frame if frame is not None else encode_frame(last, "OFF")
         reply = raw.send_bytes(data) if not name.startswith("truncated") else None
         if reply is None:
             raw.port.write(data)
@@ -363,26 +365,35 @@ def test_garbage_truncated_bad_checksum_and_replayed_frames_are_refused_and_chan
         assert reply.verdict is code, name
         assert reply.last_event is code, name
         assert reply.output is EnergyMode.CUT, f"{name} changed the output"
-        assert reply.last_seq == 11, f"{name} consumed a sequence number"
+        assert reply.last_seq == last, f"{name} consumed a sequence number"
         if code is not EsuCode.ESEQ:
             assert reply.seq == 0, "an unattributable frame is answered with seq 0"
         else:
             assert reply.seq == int(data[1:].split(b",")[0])
+        # A valid frame after each refused one feeds the 200 ms watchdog (only valid frames
+        # do, below): on a loaded machine the wall-paced firmware saw the seven cases take
+        # longer than that, and the watchdog, rightly, turned the output off.
+        last += 1
+        keep_alive = raw.send(last, "STATUS")
+        assert keep_alive.ok, name
+        assert keep_alive.output is EnergyMode.CUT, f"{name} changed the output"
     # The truncated frame's partner: "$" + rest, itself a broken frame, refused too.
     assert raw.send_bytes(off_frame[6:]).verdict is EsuCode.EFRAME
-    status = raw.send(12, "STATUS")
+    last += 1
+    status = raw.send(last, "STATUS")
     assert status.ok
     assert status.output is EnergyMode.CUT
     assert status.frames_bad == bad_before + len(cases) + 1
 
     # A truncated frame followed by silence is refused by the frame timeout (20 ms).
-    raw.port.write(b"$13,OF")
+    raw.port.write(f"${last + 1},OF".encode())
     timed_out = raw.read_reply()
     assert timed_out.verdict is EsuCode.EFRAME
     assert timed_out.output is EnergyMode.CUT
 
     # Only valid frames feed the watchdog: garbage every 50 ms does not keep energy on.
-    assert raw.send(14, "PING").ok
+    last += 2
+    assert raw.send(last, "PING").ok
     pins = emulator.snapshot()[0]
     stop = threading.Event()
 
@@ -397,7 +408,7 @@ def test_garbage_truncated_bad_checksum_and_replayed_frames_are_refused_and_chan
     finally:
         stop.set()
         spammer.join()
-    last_valid = emulator.wait_line("RX", r"\$14,PING")
+    last_valid = emulator.wait_line("RX", rf"\${last},PING")
     assert off.t_us - last_valid.t_us <= WATCHDOG_US + SLACK_US
 
 
