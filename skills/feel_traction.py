@@ -28,8 +28,8 @@ pulls back with its drag alone. This skill makes that test with the arm's CRTK
 With ``came_along`` (the main tree: 0.8), a tug that reads held by the slope alone (its rise
 under ``held_rise``, its load under ``max_load``) is free where the seen gallbladder came along
 whole: both its trailing and leading edges (the 3rd and 97th percentiles of its mask's 3D
-points along the tug) moved that fraction of the forceps' travel (:meth:`FeelTraction.
-_slope_only_verdict`; docs/skills.md, "Came along").
+points along the tug) moved that fraction of the forceps' travel (docs/skills.md, "Came
+along"; the reasons in ``FeelTraction._slope_only_verdict``).
 
 ``lift`` first raises the forceps along ``lift_along`` (the aligned FBF's ``+x``, the surface
 normal) and tugs from there, then lowers it again at the end. The forceps aligned parallel to
