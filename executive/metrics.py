@@ -243,25 +243,25 @@ class MetricsCollector:
                     current.cut_distance += step
             self._last_tip = tip
 
-    def _cutting(self) -> bool:
-        """A skill that requests energy is running (its status after this tick)."""
-        if self._energy_skills is None:
+    def _tree_skills(self) -> list[Skill[Any]]:
+        """The tree's skills (none before the runner has registered the tree)."""
+        if self._skills is None:
             nodes = self.runtime.nodes()
             if not nodes:
-                return False  # the runner has not registered the tree yet
-            self._energy_skills = [n for n in nodes.values()
-                                   if isinstance(n, Skill) and n.requests_energy]
-        return any(n.status is Status.RUNNING for n in self._energy_skills)
+                return []
+            self._skills = [n for n in nodes.values() if isinstance(n, Skill)]
+            self._energy_skills = [n for n in self._skills if n.requests_energy]
+        return self._skills
+
+    def _cutting(self) -> bool:
+        """A skill that requests energy is running (its status after this tick)."""
+        self._tree_skills()
+        return any(n.status is Status.RUNNING for n in self._energy_skills or ())
 
     def _followed(self, scene: Scene) -> FloatArray | None:
         """The points a running boundary-following skill chose its targets among on this
         tick's Scene (``None``: none runs, or it has not read this Scene)."""
-        if self._skills is None:
-            nodes = self.runtime.nodes()
-            if not nodes:
-                return None
-            self._skills = [n for n in nodes.values() if isinstance(n, Skill)]
-        for node in self._skills:
+        for node in self._tree_skills():
             if node.status is not Status.RUNNING:
                 continue
             followed = node.followed_boundary()
