@@ -29,6 +29,7 @@ from py_trees.common import Status
 
 from executive.session import Session
 from perception.scene import Scene
+from skills.feel_traction import edges_came_along, seen_gallbladder
 
 FloatArray = npt.NDArray[np.float64]
 FEEL_NODE = "feel_for_attachment"
@@ -51,15 +52,6 @@ class Tug:
     stations: list[Station] = field(default_factory=list)
 
 
-def _seen_points(scene: Scene) -> FloatArray | None:
-    mask = scene.masks.get("gallbladder")
-    if mask is None or scene.cloud is None:
-        return None
-    points = np.asarray(scene.cloud)[mask]
-    points = points[np.all(np.isfinite(points), axis=1)]
-    return points.astype(np.float64) if len(points) >= 200 else None
-
-
 def _fraction(moved: float, travel: float) -> str:
     return f"{moved / travel:5.2f}"
 
@@ -77,13 +69,12 @@ def _report(tug: Tug) -> str:
     moved = (far.vertices - first.vertices) @ u
     out = (f"{head}  truth p5 {_fraction(float(np.percentile(moved, 5)), travel)} "
            f"p50 {_fraction(float(np.median(moved)), travel)}")
-    if first.seen is not None and far.seen is not None:
-        a, b = first.seen @ u, far.seen @ u
-        trailing = float(np.percentile(b, 3) - np.percentile(a, 3))
-        leading = float(np.percentile(b, 97) - np.percentile(a, 97))
-        out += (f"  seen trailing {_fraction(trailing, travel)}"
-                f" leading {_fraction(leading, travel)}"
-                f" centroid {_fraction(float(b.mean() - a.mean()), travel)}")
+    came = (None if first.seen is None or far.seen is None
+            else edges_came_along(first.seen, far.seen, far.forceps - first.forceps))
+    if came is not None and first.seen is not None and far.seen is not None:
+        centroid = float((far.seen.mean(axis=0) - first.seen.mean(axis=0)) @ u)
+        out += (f"  seen trailing {came[0]:5.2f} leading {came[1]:5.2f}"
+                f" centroid {_fraction(centroid, travel)}")
     return out
 
 
@@ -122,7 +113,7 @@ def main() -> None:
                             int(np.count_nonzero(world.attached))))
         tugs[-1].stations.append(Station(
             now, np.asarray(truth.instrument_pose("fbf").position, dtype=np.float64),
-            camera.to_camera(world.vertex_positions()).reshape(-1, 3), _seen_points(scene)))
+            camera.to_camera(world.vertex_positions()).reshape(-1, 3), seen_gallbladder(scene)))
 
     run_probed(session, each_new_scene(0.0, probe), args.t1)
     for tug in tugs:

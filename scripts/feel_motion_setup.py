@@ -28,8 +28,7 @@ from py_trees.common import Status
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feel_motion import _seen_points
-
+from skills.feel_traction import edges_came_along, seen_gallbladder
 from tests.safety.test_guards_twin import run_twin
 from tests.skills.test_feel_traction_twin import LIFTED, feel_tree, pulled_leaving
 
@@ -61,7 +60,7 @@ def main() -> None:
         scene = runner.runtime.scene
         stations.append((np.array(world.fbf.true_pose_world.position, dtype=np.float64),
                          world.vertex_positions(),
-                         None if scene is None else _seen_points(scene)))
+                         None if scene is None else seen_gallbladder(scene)))
 
     params = {**LIFTED, "along": args.along, "then": []}
     patch = pytest.MonkeyPatch()
@@ -84,11 +83,10 @@ def main() -> None:
     view = "seen: no gallbladder mask"
     if first_seen is not None and seen is not None:
         to_camera = state_camera["to_camera"]
-        u_camera = (to_camera(forceps) - to_camera(first_forceps)).reshape(3) / travel
-        a, b = first_seen @ u_camera, seen @ u_camera
-        trailing = (np.percentile(b, 3) - np.percentile(a, 3)) / travel
-        leading = (np.percentile(b, 97) - np.percentile(a, 97)) / travel
-        view = f"seen trailing {trailing:.2f} leading {leading:.2f}"
+        came = edges_came_along(first_seen, seen,
+                                (to_camera(forceps) - to_camera(first_forceps)).reshape(3))
+        if came is not None:
+            view = f"seen trailing {came[0]:.2f} leading {came[1]:.2f}"
     print(f"{args.case} seed {args.seed} along {args.along}: tug {travel * 1e3:.1f} mm, truth "
           f"p5 {np.percentile(moved, 5):.2f} p50 {np.median(moved):.2f}, {view}; "
           f"{run.outcome}: {end['detail']}")
